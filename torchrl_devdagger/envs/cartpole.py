@@ -1,0 +1,141 @@
+"""Cart-pole environments for DevDAgger: ground-truth states and, optionally, stacked frames."""
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torchrl.envs import CatFrames, Compose, GymEnv, StepCounter, TransformedEnv
+
+from torchrl_devdagger._validation import check_choice, check_int, check_probability
+from torchrl_devdagger.envs.continuous_cartpole import CONTINUOUS_CARTPOLE_ID, register
+from torchrl_devdagger.envs.pixels import CART_CROP, ResizeFrames
+from torchrl_devdagger.envs.random_action import RandomActionTransform
+
+__all__ = ["make_cartpole_env", "make_env", "ENV_NAMES"]
+
+# Gymnasium renders through pygame; with no screen it must not try to open one.
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
+ENV_NAMES = {
+    "CartPole-v1": False,
+    "cartpole": False,
+    CONTINUOUS_CARTPOLE_ID: True,
+    "ContinuousCartPole-v1": True,
+    "continuous_cartpole": True,
+}
+
+_OPTIONS = (
+    "max_steps",
+    "from_pixels",
+    "frame_size",
+    "frames",
+    "crop",
+    "random_action_prob",
+    "continuous",
+    "seed",
+    "device",
+)
+
+
+def make_cartpole_env(
+    *,
+    max_steps: int = 500,
+    from_pixels: bool = False,
+    frame_size: int = 64,
+    frames: int = 2,
+    crop: Sequence[int] | str | None = None,
+    random_action_prob: float = 0.0,
+    continuous: bool = False,
+    seed: int | None = None,
+    device: torch.device | str | None = None,
+    **unknown: Any,
+) -> TransformedEnv:
+    """Builds gymnasium's cart-pole as a TorchRL env, with stacked frames if asked.
+
+    The env always carries the ground-truth state ``[x, x_dot, theta, theta_dot]`` under
+    ``"observation"`` (the experts read it; a visual novice must not) and the episode step under
+    ``"step_count"``. With ``from_pixels=True`` it also renders every step and reset, resizes the
+    frame to ``frame_size`` and stacks the last ``frames`` frames on the channel axis, oldest
+    first: ``"pixels"`` is float32 ``[3 * frames, frame_size, frame_size]`` in ``[0, 1]``.
+
+    Actions: ``CartPole-v1`` takes a categorical action (int64, ``0`` pushes left, ``1`` right);
+    ``continuous=True`` builds the continuous-force variant (float ``[1]`` in ``[-1, 1]``).
+
+    Args:
+        max_steps (int): episode cap (truncation). 500 for the standard protocol, 100 for the
+            paper protocol.
+        from_pixels (bool): add the rendered, resized, stacked ``"pixels"`` entry.
+        frame_size (int): output frame height and width, at least 8.
+        frames (int): number of consecutive frames stacked, at least 1.
+        crop (tuple, str, optional): ``(top, left, height, width)`` window of the 400 x 600 frame
+            to keep before resizing, or ``"cart"`` for the band that holds the cart and pole
+            (:data:`~torchrl_devdagger.envs.pixels.CART_CROP`). ``None`` keeps the whole frame.
+        random_action_prob (float): probability that the executed action is replaced by a
+            uniform random one (the paper's evaluation noise is 0.2).
+        continuous (bool): continuous-force variant instead of the discrete one.
+        seed (int, optional): seeds the env and the random-action noise.
+        device (torch.device, optional): device of the env's outputs.
+
+    Returns:
+        a :class:`~torchrl.envs.TransformedEnv`.
+
+    Raises:
+        ValueError: for an option out of range or an unknown option name, before any env is built.
+
+    Examples:
+        >>> env = make_cartpole_env(from_pixels=True, max_steps=100)
+        >>> td = env.reset()
+        >>> td["pixels"].shape, td["observation"].shape
+        (torch.Size([6, 64, 64]), torch.Size([4]))
+    """
+    if unknown:
+        raise ValueError(
+            f"make_cartpole_env got unknown option(s) {sorted(unknown)}: allowed options are "
+            f"{', '.join(_OPTIONS)}."
+        )
+    max_steps = check_int("max_steps", max_steps, minimum=1)
+    frame_size = check_int("frame_size", frame_size, minimum=8)
+    frames = check_int("frames", frames, minimum=1)
+    random_action_prob = check_probability("random_action_prob", random_action_prob)
+    if isinstance(crop, str):
+        check_choice("crop", crop, ("cart",))
+        crop = CART_CROP
+    if seed is not None:
+        seed = check_int("seed", seed)
+
+    env_name = CONTINUOUS_CARTPOLE_ID if continuous else "CartPole-v1"
+    if continuous:
+        register()
+    base_env = GymEnv(
+        env_name,
+        from_pixels=bool(from_pixels),
+        pixels_only=False,
+        categorical_action_encoding=True,
+        max_episode_steps=max_steps,
+        device=device,
+    )
+    transforms = [StepCounter()]
+    if from_pixels:
+        transforms.append(ResizeFrames(frame_size, crop=crop, in_keys=["pixels"]))
+        if frames > 1:
+            transforms.append(CatFrames(N=frames, dim=-3, in_keys=["pixels"]))
+    if random_action_prob > 0:
+        transforms.append(RandomActionTransform(random_action_prob, seed=seed))
+    env = TransformedEnv(base_env, Compose(*transforms))
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+def make_env(name: str = "CartPole-v1", **options: Any) -> TransformedEnv:
+    """Builds an env by name: ``"CartPole-v1"`` or ``"ContinuousCartPole-v1"`` (and aliases).
+
+    Keyword options are those of :func:`make_cartpole_env`.
+
+    Raises:
+        ValueError: for an unknown name, listing the known ones.
+    """
+    continuous = ENV_NAMES.get(check_choice("env.name", name, ENV_NAMES))
+    return make_cartpole_env(continuous=continuous, **options)
