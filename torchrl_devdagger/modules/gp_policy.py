@@ -1,0 +1,1235 @@
+"""Exact Gaussian-process novice policy as a TensorDict module.
+
+:class:`GPPolicy` regresses (features of) observations onto an expert's continuous
+command with one batch-independent multi-output exact GP, and writes the predictive
+mean, the predictive std and the action into a tensordict. It knows nothing about the
+environment: an uncertainty gate (DevDAgger queries the expert when
+``scale > alpha * prior_std``) and the data collection loop live elsewhere.
+"""
+from __future__ import annotations
+
+import math
+import pickle
+import time
+import warnings
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import gpytorch
+import torch
+from linear_operator.utils.errors import NotPSDError
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey, unravel_key
+from torch import nn
+
+from torchrl_devdagger.modules._exact_predictor import ExactGPPredictor
+from torchrl_devdagger.modules.features import FeatureScaling
+from torchrl_devdagger.modules.gp_model import (
+    BatchIndependentExactGP,
+    exact_marginal_log_likelihood,
+    make_likelihood,
+)
+
+__all__ = ["GPPolicy", "FitResult", "GPFitWarning"]
+
+_FORMAT = "torchrl_devdagger.GPPolicy"
+_FORMAT_VERSION = 1
+_ACTION_MAPPINGS = ("identity", "discrete")
+_OBJECTIVES = ("fast", "gpytorch")
+
+
+class GPFitWarning(UserWarning):
+    """Warned by :meth:`GPPolicy.fit` when an optimizer attempt fails (the fit never raises for that)."""
+
+
+@dataclass
+class FitResult:
+    """Outcome of :meth:`GPPolicy.fit`.
+
+    Attributes:
+        success (bool): whether new hyperparameters were accepted. On failure the previous
+            hyperparameters and normalization statistics are in place.
+        loss (float): final negative exact marginal log-likelihood per data point (summed over
+            outputs, prior terms included); ``nan`` on failure.
+        iterations (int): optimizer iterations of the accepted attempt (0 on failure).
+        evaluations (int): objective evaluations over all attempts.
+        seconds (float): wall-clock time of the whole call.
+        message (str): what happened, including every failed attempt.
+        optimizer (str or None): ``"lbfgs"`` or ``"adam"`` for the accepted attempt.
+        jitter (float or None): Cholesky jitter level of the accepted attempt.
+        n_data (int): number of training points.
+        converged (bool): whether L-BFGS stopped on its tolerances before ``iterations``
+            (False for Adam and on failure).
+    """
+
+    success: bool
+    loss: float
+    iterations: int
+    evaluations: int
+    seconds: float
+    message: str
+    optimizer: str | None
+    jitter: float | None
+    n_data: int
+    converged: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        """The result as a plain dict."""
+        return asdict(self)
+
+
+class _AttemptFailed(RuntimeError):
+    """An optimizer attempt failed in a way that a larger jitter would not fix."""
+
+
+def _dtype_to_str(dtype: torch.dtype) -> str:
+    return str(dtype).replace("torch.", "")
+
+
+def _str_to_dtype(name: str) -> torch.dtype:
+    dtype = getattr(torch, str(name).replace("torch.", ""), None)
+    if not isinstance(dtype, torch.dtype):
+        raise ValueError(f"Unknown dtype {name!r} in a GPPolicy file/config.")
+    return dtype
+
+
+def _key_to_plain(key: NestedKey):
+    key = unravel_key(key)
+    return key if isinstance(key, str) else list(key)
+
+
+def _plain_to_key(key) -> NestedKey:
+    return key if isinstance(key, str) else tuple(key)
+
+
+class GPPolicy(TensorDictModuleBase):
+    """Exact-GP novice policy: observation (features) to the expert's command, with uncertainty.
+
+    One GPyTorch :class:`~torchrl_devdagger.modules.gp_model.BatchIndependentExactGP` with
+    ``batch_shape=[action_dim]`` (independent outputs, RBF-ARD kernels, constant or linear
+    mean) is fitted by maximizing the exact marginal log-likelihood (:meth:`fit`).
+    Predictions go through a plain-torch cached exact posterior
+    (:class:`~torchrl_devdagger.modules.ExactGPPredictor`), rebuilt exactly once, on the next
+    call, after any change of the data, the hyperparameters, the statistics or the feature module
+    (detected from tensor versions/storages and GP hyperparameter values; ``cache_rebuilds``
+    counts the rebuilds). When only :meth:`extend` happened since the last build, the rebuild is
+    an exact ``O(n^2 k)`` block update of the Cholesky factor instead of an ``O(n^3)``
+    factorization (``cache_appends`` counts those). A query then costs ``O(n d)`` for the mean
+    and ``O(n^2)`` (one triangular solve) for the exact variance.
+
+    A call reads ``in_keys`` and writes
+
+    * ``loc_key`` (``"loc"``): the predictive mean, ``[*batch, action_dim]``;
+    * ``scale_key`` (``"scale"``): the predictive std of the *targets*,
+      ``sqrt(var_f + noise)``, in output units;
+    * ``latent_scale_key`` (``"latent_scale"``): the std of the latent function,
+      ``sqrt(var_f)``;
+    * ``action_key`` (``"action"``): ``loc`` (``action_mapping="identity"``) or
+      ``(loc > 0).long()`` (``"discrete"``; squeezed over the last dim when ``action_dim == 1``).
+
+    Outputs have the float dtype of the observation (the default dtype for integer
+    observations); the GP arithmetic is float64. Far from the data ``scale`` tends to
+    :attr:`prior_std` ``= sqrt(outputscale + noise)``, the quantity an uncertainty gate
+    multiplies; without data the module returns the prior (``loc = 0`` for the constant mean).
+
+    The training set lives in fixed-capacity buffers (``train_inputs``
+    ``[capacity, *obs_shape]`` in the observation dtype, ``train_targets``
+    ``[capacity, action_dim]`` float64, ``num_data``) next to the standardization statistics
+    (``input_mean``/``input_std`` of the features, ``target_mean``/``target_std``, fixed at fit
+    time), so ``state_dict()`` carries the data and has a fixed structure.
+
+    Args:
+        input_dim (int): GP input dimension: the feature dimension (the observation's last
+            dimension when ``feature`` is None).
+        action_dim (int): number of outputs ``m``. Defaults to 1.
+
+    Keyword Args:
+        in_keys (sequence of NestedKey): the observation key(s). Several keys are
+            concatenated along the last dimension. Defaults to ``("observation",)``.
+        loc_key, scale_key, latent_scale_key, action_key (NestedKey): output keys.
+        action_mapping (str): ``"identity"`` (continuous, ``action = loc``) or ``"discrete"``.
+        feature (nn.Module, optional): applied to the observations before the GP (e.g.
+            :class:`FeatureScaling`, or a CNN for pixels); its output ``[N, input_dim]`` is
+            the GP input. It is put in eval mode for predictions. Defaults to None (identity).
+        mean (str): ``"constant"`` (default) or ``"linear"`` GP prior mean.
+        capacity (int): maximum number of training points. Defaults to 5000.
+        obs_shape (sequence of int, optional): observation shape (without batch dims). Known
+            when ``feature`` is None (``(input_dim,)``); otherwise taken from the first data.
+        obs_dtype (torch.dtype, optional): dtype of the stored observations. Defaults to the
+            dtype of the first data (float32 when ``feature`` is None and nothing is given).
+        device (torch.device, optional): device of all buffers and parameters.
+        fit_iterations (int): maximum L-BFGS iterations of the first fit. Defaults to 100.
+        warm_fit_iterations (int): maximum L-BFGS iterations of later (warm-started) fits; the
+            optimization continues over successive refits. Defaults to 5.
+        fit_tolerance_grad (float): L-BFGS gradient tolerance. Defaults to 1e-5.
+        fit_tolerance_change (float): L-BFGS tolerance on loss/parameter changes. Defaults to 1e-7.
+        adam_iterations (int): Adam steps of the fallback optimizer. Defaults to 150.
+        adam_lr (float): Adam learning rate. Defaults to 0.05.
+        noise_lower_bound (float): lower bound of the noise variance, standardized units.
+            Defaults to 1e-4.
+        initial_noise (float): noise variance before the first fit (standardized units, which
+            are output units before the first fit). Defaults to 1e-2.
+        initial_outputscale (float): outputscale before the first fit. Defaults to 1.0.
+        lengthscale_prior (str or None): ``"default"`` (log-normal, median ``sqrt(input_dim)``
+            in standardized input units) or None. Defaults to ``"default"``.
+        lengthscale_upper_bound (float, optional): upper bound of the lengthscales (standardized
+            input units), None for none. Defaults to None.
+        lengthscale_lower_bound (float): lower bound of the lengthscales (standardized input
+            units). Defaults to 1e-3.
+        jitter_levels (sequence of float): escalating Cholesky jitters (each used only if the
+            plain factorization fails). Defaults to ``(1e-8, 1e-6, 1e-4)``.
+        objective (str): ``"fast"`` (default): the exact MLL with an analytic gradient,
+            numerically identical to GPyTorch's ``ExactMarginalLogLikelihood`` and ~2-3x faster;
+            ``"gpytorch"``: GPyTorch's ``ExactMarginalLogLikelihood`` itself.
+        check_finite (bool): raise a ``ValueError`` on non-finite inputs. Defaults to True.
+        feature_batch_size (int): batch size used to encode the training set with ``feature``.
+        num_threads (int, "auto" or None): torch intra-op threads for the GP computations (set
+            temporarily with ``torch.set_num_threads`` and restored). ``"auto"`` (default): one thread
+            for queries of at most 64 points and for fits/cache builds with at most 512 points (small
+            kernels gain nothing from threads, and lose a lot when the cores are oversubscribed),
+            torch's setting otherwise. An int applies to all GP computations; None never changes
+            torch's setting.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_devdagger.modules import GPPolicy
+        >>> policy = GPPolicy(input_dim=2, action_dim=1)
+        >>> X = torch.rand(50, 2)
+        >>> policy.set_data(X, torch.sin(3 * X[:, :1]))
+        >>> result = policy.fit()
+        >>> td = policy(TensorDict(observation=torch.rand(8, 2), batch_size=[8]))
+        >>> td["loc"].shape, td["scale"].shape, td["action"].shape
+        (torch.Size([8, 1]), torch.Size([8, 1]), torch.Size([8, 1]))
+        >>> query_expert = td["scale"] > 0.5 * policy.prior_std   # DevDAgger's gate, alpha = 0.5
+    """
+
+    def __init__(
+        self,
+        input_dim: int,
+        action_dim: int = 1,
+        *,
+        in_keys: Sequence[NestedKey] = ("observation",),
+        loc_key: NestedKey = "loc",
+        scale_key: NestedKey = "scale",
+        latent_scale_key: NestedKey = "latent_scale",
+        action_key: NestedKey = "action",
+        action_mapping: str = "identity",
+        feature: nn.Module | None = None,
+        mean: str = "constant",
+        capacity: int = 5000,
+        obs_shape: Sequence[int] | None = None,
+        obs_dtype: torch.dtype | str | None = None,
+        device: torch.device | str | None = None,
+        fit_iterations: int = 100,
+        warm_fit_iterations: int = 5,
+        fit_tolerance_grad: float = 1e-5,
+        fit_tolerance_change: float = 1e-7,
+        adam_iterations: int = 150,
+        adam_lr: float = 0.05,
+        noise_lower_bound: float = 1e-4,
+        initial_noise: float = 1e-2,
+        initial_outputscale: float = 1.0,
+        lengthscale_prior: str | None = "default",
+        lengthscale_lower_bound: float = 1e-3,
+        lengthscale_upper_bound: float | None = None,
+        jitter_levels: Sequence[float] = (1e-8, 1e-6, 1e-4),
+        objective: str = "fast",
+        check_finite: bool = True,
+        feature_batch_size: int = 1024,
+        num_threads: int | str | None = "auto",
+    ) -> None:
+        super().__init__()
+        # ---------------------------------------------------------------- argument checks
+        if not isinstance(input_dim, int) or input_dim < 1:
+            raise ValueError(f"GPPolicy(input_dim={input_dim!r}): input_dim must be a positive int (the GP input/feature dimension).")
+        if not isinstance(action_dim, int) or action_dim < 1:
+            raise ValueError(f"GPPolicy(action_dim={action_dim!r}): action_dim must be a positive int (the number of outputs).")
+        if action_mapping not in _ACTION_MAPPINGS:
+            raise ValueError(f"GPPolicy(action_mapping={action_mapping!r}): expected one of {_ACTION_MAPPINGS}.")
+        if mean not in ("constant", "linear"):
+            raise ValueError(f"GPPolicy(mean={mean!r}): expected 'constant' or 'linear'.")
+        if objective not in _OBJECTIVES:
+            raise ValueError(f"GPPolicy(objective={objective!r}): expected one of {_OBJECTIVES}.")
+        if not isinstance(capacity, int) or capacity < 1:
+            raise ValueError(f"GPPolicy(capacity={capacity!r}): capacity must be a positive int (maximum number of training points).")
+        if not (num_threads is None or num_threads == "auto" or (isinstance(num_threads, int) and num_threads >= 1)):
+            raise ValueError(f"GPPolicy(num_threads={num_threads!r}): expected 'auto', None or a positive int.")
+        if lengthscale_prior not in ("default", None):
+            raise ValueError(f"GPPolicy(lengthscale_prior={lengthscale_prior!r}): expected 'default' or None.")
+        if feature is not None and not isinstance(feature, nn.Module):
+            raise TypeError(f"GPPolicy(feature=...) must be an nn.Module or None, got {type(feature).__name__}.")
+        if isinstance(feature, FeatureScaling) and feature.out_features != input_dim:
+            raise ValueError(
+                f"GPPolicy(input_dim={input_dim}) but the FeatureScaling feature outputs {feature.out_features} "
+                f"features (indices={feature.indices.tolist()}): set input_dim={feature.out_features}."
+            )
+        in_keys = [in_keys] if isinstance(in_keys, str) else list(in_keys)
+        if len(in_keys) == 0:
+            raise ValueError("GPPolicy(in_keys=[]): give at least one observation key.")
+        if feature is None:
+            if obs_shape is not None and tuple(obs_shape) != (input_dim,):
+                raise ValueError(
+                    f"GPPolicy(obs_shape={tuple(obs_shape)}) without a feature module needs obs_shape == (input_dim,) "
+                    f"== ({input_dim},): the observations are the GP inputs."
+                )
+            obs_shape = (input_dim,)
+        self.input_dim = input_dim
+        self.action_dim = action_dim
+        self.action_mapping = action_mapping
+        self.mean = mean
+        self.capacity = capacity
+        self.fit_iterations = int(fit_iterations)
+        self.warm_fit_iterations = int(warm_fit_iterations)
+        self.fit_tolerance_grad = float(fit_tolerance_grad)
+        self.fit_tolerance_change = float(fit_tolerance_change)
+        self.adam_iterations = int(adam_iterations)
+        self.adam_lr = float(adam_lr)
+        self.jitter_levels = tuple(float(j) for j in jitter_levels)
+        if not self.jitter_levels:
+            raise ValueError("GPPolicy(jitter_levels=()): give at least one jitter level, e.g. (1e-8, 1e-6, 1e-4).")
+        self.objective = objective
+        self.check_finite = bool(check_finite)
+        self.feature_batch_size = int(feature_batch_size)
+        self.num_threads = num_threads
+
+        self.in_keys = in_keys
+        self.loc_key = unravel_key(loc_key)
+        self.scale_key = unravel_key(scale_key)
+        self.latent_scale_key = unravel_key(latent_scale_key)
+        self.action_key = unravel_key(action_key)
+        self.out_keys = [self.loc_key, self.scale_key, self.latent_scale_key, self.action_key]
+        self._in_key_names = ", ".join(repr(k) for k in self.in_keys)
+
+        self._config = {
+            "input_dim": input_dim,
+            "action_dim": action_dim,
+            "in_keys": [_key_to_plain(k) for k in self.in_keys],
+            "loc_key": _key_to_plain(loc_key),
+            "scale_key": _key_to_plain(scale_key),
+            "latent_scale_key": _key_to_plain(latent_scale_key),
+            "action_key": _key_to_plain(action_key),
+            "action_mapping": action_mapping,
+            "mean": mean,
+            "capacity": capacity,
+            "fit_iterations": self.fit_iterations,
+            "warm_fit_iterations": self.warm_fit_iterations,
+            "fit_tolerance_grad": self.fit_tolerance_grad,
+            "fit_tolerance_change": self.fit_tolerance_change,
+            "adam_iterations": self.adam_iterations,
+            "adam_lr": self.adam_lr,
+            "noise_lower_bound": float(noise_lower_bound),
+            "initial_noise": float(initial_noise),
+            "initial_outputscale": float(initial_outputscale),
+            "lengthscale_prior": lengthscale_prior,
+            "lengthscale_lower_bound": float(lengthscale_lower_bound),
+            "lengthscale_upper_bound": None if lengthscale_upper_bound is None else float(lengthscale_upper_bound),
+            "jitter_levels": list(self.jitter_levels),
+            "objective": objective,
+            "check_finite": self.check_finite,
+            "feature_batch_size": self.feature_batch_size,
+            "num_threads": num_threads,
+        }
+
+        # ---------------------------------------------------------------- submodules
+        self.feature = feature
+        self._feature_in_float64 = feature is None or isinstance(feature, FeatureScaling)
+        likelihood = make_likelihood(action_dim, noise_lower_bound=noise_lower_bound, initial_noise=initial_noise)
+        self.gp = BatchIndependentExactGP(
+            input_dim,
+            action_dim,
+            likelihood,
+            mean=mean,
+            lengthscale_prior=lengthscale_prior,
+            lengthscale_lower_bound=lengthscale_lower_bound,
+            lengthscale_upper_bound=lengthscale_upper_bound,
+            initial_outputscale=initial_outputscale,
+        ).to(torch.float64)
+        self.gp.eval()
+
+        # ---------------------------------------------------------------- buffers
+        f64 = torch.float64
+        if isinstance(obs_dtype, str):
+            obs_dtype = _str_to_dtype(obs_dtype)
+        self._obs_dtype_arg = obs_dtype
+        if obs_shape is not None:
+            obs_shape = tuple(int(s) for s in obs_shape)
+            self.register_buffer("train_inputs", torch.zeros((capacity, *obs_shape), dtype=obs_dtype or torch.get_default_dtype()))
+        else:  # allocated on the first data (or load_state_dict)
+            self.register_buffer("train_inputs", torch.zeros((capacity, 0), dtype=obs_dtype or torch.get_default_dtype()))
+        self._obs_shape = obs_shape
+        self.register_buffer("train_targets", torch.zeros(capacity, action_dim, dtype=f64))
+        self.register_buffer("num_data", torch.zeros((), dtype=torch.long))
+        self.register_buffer("input_mean", torch.zeros(input_dim, dtype=f64))
+        self.register_buffer("input_std", torch.ones(input_dim, dtype=f64))
+        self.register_buffer("target_mean", torch.zeros(action_dim, dtype=f64))
+        self.register_buffer("target_std", torch.ones(action_dim, dtype=f64))
+        self.register_buffer("num_fits", torch.zeros((), dtype=torch.long))
+
+        # ---------------------------------------------------------------- caches
+        self._data_version = 0
+        self._predictor: ExactGPPredictor | None = None
+        self._cache_key: tuple | None = None
+        self._cache_values: list[torch.Tensor] = []
+        self._watched = False
+        self._feature_modules: list[nn.Module] = []
+        self._gp_slots: list[tuple[nn.Module, str]] = []
+        self.cache_rebuilds = 0  # number of times the prediction cache was built (for tests/diagnostics)
+        self.cache_appends = 0  # how many of those were O(n^2) appends after extend()
+        self._feature_checked = False
+        self._append_key: tuple | None = None
+        self.last_fit: FitResult | None = None
+        if device is not None:
+            self.to(device)
+
+    # ================================================================== properties
+    @property
+    def likelihood(self) -> gpytorch.likelihoods.GaussianLikelihood:
+        """The GPyTorch Gaussian likelihood (``batch_shape=[action_dim]``, standardized units)."""
+        return self.gp.likelihood
+
+    @property
+    def n_data(self) -> int:
+        """Number of stored training points."""
+        return int(self.num_data)
+
+    @property
+    def obs_shape(self) -> tuple[int, ...] | None:
+        """Shape of one observation (None until known)."""
+        return self._obs_shape
+
+    @property
+    def device(self) -> torch.device:
+        return self.train_targets.device
+
+    @property
+    def outputscale(self) -> torch.Tensor:
+        """Signal variance per output, output units, ``[action_dim]`` float64."""
+        with torch.no_grad():
+            return self.gp.covar_module.outputscale.detach().reshape(self.action_dim) * self.target_std.square()
+
+    @property
+    def noise(self) -> torch.Tensor:
+        """Likelihood noise variance per output, output units, ``[action_dim]`` float64."""
+        with torch.no_grad():
+            return self.gp.likelihood.noise.detach().reshape(self.action_dim) * self.target_std.square()
+
+    @property
+    def prior_std(self) -> torch.Tensor:
+        """``sqrt(outputscale + noise)`` per output, output units, ``[action_dim]`` float64.
+
+        The limit of ``scale`` far from the data, and what DevDAgger's query threshold multiplies.
+        Always reflects the current hyperparameters (cheap when the prediction cache is valid).
+        """
+        predictor = self._predictor
+        if predictor is not None and self._cache_is_valid():
+            return predictor.prior_std.clone()
+        return (self.outputscale + self.noise).sqrt()
+
+    @property
+    def latent_prior_std(self) -> torch.Tensor:
+        """``sqrt(outputscale)`` per output, output units, ``[action_dim]``: the limit of ``latent_scale`` far from data."""
+        predictor = self._predictor
+        if predictor is not None and self._cache_is_valid():
+            return predictor.latent_prior_std.clone()
+        return self.outputscale.sqrt()
+
+    @property
+    def lengthscale(self) -> torch.Tensor:
+        """Lengthscales in feature units (before standardization), ``[action_dim, input_dim]`` float64."""
+        with torch.no_grad():
+            ls = self.gp.covar_module.base_kernel.lengthscale.detach().reshape(self.action_dim, self.input_dim)
+            return ls * self.input_std.unsqueeze(0)
+
+    # ================================================================== data
+    def _as_data(self, X, Y, where: str) -> tuple[torch.Tensor, torch.Tensor]:
+        X = torch.as_tensor(X)
+        Y = torch.as_tensor(Y)
+        m = self.action_dim
+        if X.ndim < 1:
+            raise ValueError(f"GPPolicy.{where}: X must have shape [n, *obs_shape], got a scalar.")
+        n = X.shape[0]
+        if Y.ndim == 1 and m == 1:
+            Y = Y.unsqueeze(-1)
+        if Y.ndim != 2 or Y.shape[1] != m:
+            raise ValueError(
+                f"GPPolicy.{where}: Y must have shape [n, action_dim] = [n, {m}]"
+                + (" (or [n])" if m == 1 else "")
+                + f", got Y of shape {tuple(Y.shape)}."
+            )
+        if Y.shape[0] != n:
+            raise ValueError(
+                f"GPPolicy.{where}: X and Y disagree on the number of points: X has shape {tuple(X.shape)} "
+                f"({n} points), Y has shape {tuple(Y.shape)} ({Y.shape[0]} points). Pass one target row per observation."
+            )
+        if Y.is_complex():
+            raise ValueError(f"GPPolicy.{where}: Y must be real, got dtype {Y.dtype}.")
+        obs_shape = tuple(X.shape[1:])
+        if self._obs_shape is not None and obs_shape != self._obs_shape:
+            if self.feature is None:
+                raise ValueError(
+                    f"GPPolicy.{where}: X has shape {tuple(X.shape)}, i.e. observations of shape {obs_shape}, but this "
+                    f"policy has input_dim={self.input_dim} and no feature module, so it expects X of shape "
+                    f"[n, {self.input_dim}]. Pass feature=... or the right input_dim."
+                )
+            raise ValueError(
+                f"GPPolicy.{where}: X has observations of shape {obs_shape}, but the policy stores observations of "
+                f"shape {self._obs_shape}. All data must share one observation shape."
+            )
+        if self.check_finite:
+            if X.is_floating_point() and not torch.isfinite(X).all():
+                raise ValueError(f"GPPolicy.{where}: X contains non-finite values (nan/inf); remove those points.")
+            if not torch.isfinite(Y).all():
+                raise ValueError(f"GPPolicy.{where}: Y contains non-finite values (nan/inf); remove those points.")
+        if n > 0:
+            self._check_feature_output(X[:1].to(self.device), f"GPPolicy.{where}(X)")
+        return X, Y.to(torch.float64)
+
+    def _check_feature_output(self, x: torch.Tensor, where: str) -> None:
+        if self.feature is None or self._feature_checked:
+            return
+        if self._obs_shape is None:
+            self._allocate_obs(tuple(x.shape[1:]), x.dtype)
+            try:
+                self._check_feature_output(x, where)
+            except Exception:
+                self._obs_shape = None
+                self.train_inputs = torch.zeros((self.capacity, 0), dtype=self.train_inputs.dtype, device=self.device)
+                raise
+            return
+        with torch.no_grad():
+            f = self._features(x.to(self.train_inputs.dtype))
+        if f.ndim != 2 or f.shape[0] != x.shape[0] or f.shape[1] != self.input_dim:
+            raise ValueError(
+                f"{where}: the feature module maps {x.shape[0]} observation(s) of shape {tuple(x.shape[1:])} to a "
+                f"tensor of shape {tuple(f.shape)}, but the GP expects [{x.shape[0]}, input_dim={self.input_dim}]. "
+                "Set input_dim to the feature dimension."
+            )
+        self._feature_checked = True  # checked once; predictions and cache builds check again cheaply
+
+    def _allocate_obs(self, obs_shape: tuple[int, ...], dtype: torch.dtype) -> None:
+        dtype = self._obs_dtype_arg or dtype
+        if not (dtype.is_floating_point or dtype in (torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64, torch.bool)):
+            raise ValueError(f"GPPolicy: unsupported observation dtype {dtype}.")
+        self.train_inputs = torch.zeros((self.capacity, *obs_shape), dtype=dtype, device=self.device)
+        self._obs_shape = tuple(obs_shape)
+        self._watched = False
+
+    def set_data(self, X, Y) -> None:
+        """Replaces the training set by ``X`` ``[n, *obs_shape]`` (raw observations) and ``Y`` ``[n, action_dim]``.
+
+        ``n`` may be 0 (clears the data). The hyperparameters and standardization statistics
+        are kept until the next :meth:`fit`.
+
+        Raises:
+            ValueError: on shape disagreement, non-finite values or ``n > capacity``.
+        """
+        X, Y = self._as_data(X, Y, "set_data")
+        n = X.shape[0]
+        if n > self.capacity:
+            raise ValueError(
+                f"GPPolicy.set_data: {n} points exceed capacity={self.capacity}. Construct the policy with "
+                f"GPPolicy(..., capacity={n}) or larger (buffers are fixed-size; the prediction cache costs "
+                f"O(n^2) memory), or pass a subset of the data."
+            )
+        with torch.no_grad():
+            if n > 0:
+                self.train_inputs[:n].copy_(X)
+                self.train_targets[:n].copy_(Y)
+            self.num_data.fill_(n)
+        self._data_version += 1
+
+    def extend(self, X, Y) -> None:
+        """Appends ``X`` ``[k, *obs_shape]`` and ``Y`` ``[k, action_dim]`` (or ``[k]`` when ``action_dim == 1``).
+
+        Raises:
+            ValueError: on shape disagreement, non-finite values or when the capacity would be exceeded.
+        """
+        X, Y = self._as_data(X, Y, "extend")
+        k = X.shape[0]
+        n = self.n_data
+        if n + k > self.capacity:
+            raise ValueError(
+                f"GPPolicy.extend: the policy holds {n} points and extend() adds {k}, which exceeds "
+                f"capacity={self.capacity}. Construct the policy with a larger capacity, e.g. "
+                f"GPPolicy(..., capacity={max(2 * self.capacity, n + k)}) (buffers are fixed-size; the prediction "
+                "cache costs O(n^2) memory), or replace the data with set_data() on a subset."
+            )
+        if k == 0:
+            return
+        # if nothing but appends happened since the cache was built, the next call extends the
+        # cached Cholesky factor in O(n^2 k) instead of refactorizing in O(n^3)
+        append_only = self._predictor is not None and self._predictor.A is not None and self._gp_values_unchanged()
+        if append_only:
+            key = self._state_key()
+            append_only = key == self._cache_key or key == self._append_key
+        with torch.no_grad():
+            self.train_inputs[n : n + k].copy_(X)
+            self.train_targets[n : n + k].copy_(Y)
+            self.num_data.fill_(n + k)
+        self._data_version += 1
+        self._append_key = self._state_key() if append_only else None
+
+    def get_data(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Views of the stored ``(X, Y)``: ``[n, *obs_shape]`` and ``[n, action_dim]``."""
+        n = self.n_data
+        return self.train_inputs[:n], self.train_targets[:n]
+
+    # ================================================================== features
+    def _features(self, x: torch.Tensor) -> torch.Tensor:
+        """GP inputs (before standardization) of observations ``x`` ``[N, *obs_shape]``: ``[N, input_dim]`` float64."""
+        feat = self.feature
+        if self._feature_in_float64:
+            x = x.to(torch.float64)
+            return x if feat is None else feat(x)
+        was_training = feat.training
+        if was_training:
+            feat.eval()
+        try:
+            f = feat(x)
+        finally:
+            if was_training:
+                feat.train()
+        return f.to(torch.float64)
+
+    def _train_features(self, start: int = 0) -> torch.Tensor:
+        n = self.n_data
+        X = self.train_inputs[start:n]
+        n = X.shape[0]
+        if self.feature is None:
+            return X.to(torch.float64)
+        bs = max(1, self.feature_batch_size)
+        with torch.no_grad():
+            F = torch.cat([self._features(X[i : i + bs]) for i in range(0, n, bs)], 0) if n else torch.zeros(0, self.input_dim, dtype=torch.float64, device=self.device)
+        if F.ndim != 2 or F.shape[1] != self.input_dim:
+            raise ValueError(
+                f"GPPolicy: the feature module outputs features of shape {tuple(F.shape)} for the training set, "
+                f"expected [{n}, input_dim={self.input_dim}]. Set input_dim to the feature dimension."
+            )
+        return F
+
+    def transform_inputs(self, x: torch.Tensor) -> torch.Tensor:
+        """Standardized GP inputs ``(feature(x) - input_mean) / input_std`` of observations ``[N, *obs_shape]``.
+
+        These are the inputs of :attr:`gp` (useful to query the GPyTorch model directly).
+        """
+        with torch.no_grad():
+            return (self._features(x) - self.input_mean) / self.input_std
+
+    # ================================================================== cache
+    def _watch(self) -> None:
+        """Collects what the cache depends on (modules, not tensors: tensors may be swapped in by weight syncs)."""
+        self._feature_modules = list(self.feature.modules()) if self.feature is not None else []
+        self._gp_slots = [
+            (mod, name)
+            for mod in self.gp.modules()
+            for name, p in mod._parameters.items()
+            if p is not None
+        ]
+        self._watched = True
+
+    def _state_key(self) -> tuple:
+        """Versions and storages of the data/statistics buffers and of the feature module's tensors."""
+        key = [self._data_version]
+        for t in self._buffers.values():
+            key.append(t._version)
+            key.append(t.data_ptr())
+        for mod in self._feature_modules:
+            for t in mod._parameters.values():
+                if t is not None:
+                    key.append(t._version)
+                    key.append(t.data_ptr())
+            for t in mod._buffers.values():
+                if t is not None:
+                    key.append(t._version)
+                    key.append(t.data_ptr())
+        return tuple(key)
+
+    def _cache_is_valid(self) -> bool:
+        return self._state_key() == self._cache_key and self._gp_values_unchanged()
+
+    def _gp_values_unchanged(self) -> bool:
+        # GP hyperparameters are compared by value: GPyTorch's setters (e.g. ``kernel.lengthscale = 2``)
+        # write through ``.data`` and bump no version counter.
+        for (mod, name), cached in zip(self._gp_slots, self._cache_values):
+            if not torch.equal(mod._parameters[name], cached):
+                return False
+        return True
+
+    def invalidate_cache(self) -> None:
+        """Forces a rebuild of the prediction cache on the next call.
+
+        Changes are detected automatically (tensor versions, storage pointers and GP
+        hyperparameter values); call this only after modifying a large feature-module
+        parameter through ``.data`` (which bypasses version counters).
+        """
+        self._cache_key = None
+        self._predictor = None
+        self._watched = False
+
+    def _get_predictor(self) -> ExactGPPredictor:
+        if self._predictor is not None and self._cache_is_valid():
+            return self._predictor
+        return self._rebuild_cache()
+
+    def _threads_for(self, size: int, small: int) -> int | None:
+        threads = self.num_threads
+        if threads == "auto":
+            return 1 if size <= small else None
+        return threads
+
+    def _rebuild_cache(self) -> ExactGPPredictor:
+        return _call_with_threads(self._threads_for(int(self.num_data), 512), self._rebuild_cache_impl)
+
+    def _rebuild_cache_impl(self) -> ExactGPPredictor:
+        if not self._watched:
+            self._watch()
+        predictor = self._predictor
+        if (
+            predictor is not None
+            and self._append_key is not None
+            and self._state_key() == self._append_key
+            and self._gp_values_unchanged()
+        ):
+            n0, n1 = predictor.n, int(self.num_data)
+            with torch.no_grad():
+                if n1 > n0 and predictor.append(self._train_features(n0), self.train_targets[n0:n1]):
+                    self._append_key = None
+                    self._cache_key = self._state_key()
+                    self.cache_rebuilds += 1
+                    self.cache_appends += 1
+                    return predictor
+        self._append_key = None
+        with torch.no_grad():
+            # a load_state_dict/weight-sync may have changed num_data
+            n_data = int(self.num_data)
+            F = self._train_features()
+            hp = {k: v.detach() for k, v in self.gp.hyperparameters().items()}
+            jitter = self.jitter_levels[0]
+            last_error = None
+            for jitter in self.jitter_levels:
+                try:
+                    predictor = ExactGPPredictor(
+                        F,
+                        self.train_targets[:n_data],
+                        input_mean=self.input_mean,
+                        input_std=self.input_std,
+                        target_mean=self.target_mean,
+                        target_std=self.target_std,
+                        jitter=jitter,
+                        **hp,
+                    )
+                    break
+                except NotPSDError as err:  # pragma: no cover - needs pathological hyperparameters
+                    last_error = err
+            else:  # pragma: no cover
+                raise RuntimeError(
+                    f"GPPolicy: the kernel matrix of the {n_data} training points is not positive definite even "
+                    f"with jitter {self.jitter_levels[-1]:g} ({last_error}). Increase noise_lower_bound or remove "
+                    "duplicated points."
+                )
+        self._predictor = predictor
+        self._cache_key = self._state_key()
+        self._cache_values = [mod._parameters[name].detach().clone() for mod, name in self._gp_slots]
+        self.cache_rebuilds += 1
+        return predictor
+
+    # ================================================================== prediction
+    def _check_finite(self, x: torch.Tensor, name: str) -> None:
+        # one reduction instead of isfinite().all(): a non-finite entry makes the float64 sum non-finite
+        # (an overflowing sum of finite values falls through to the exact check)
+        if not math.isfinite(x.sum().item()) and not bool(torch.isfinite(x).all()):
+            raise ValueError(
+                f"GPPolicy: the input {name} contains non-finite values (nan/inf). The GP cannot predict at "
+                "non-finite inputs; check the environment/observation transforms."
+            )
+
+    def _predict_stacked(self, x: torch.Tensor, name: str) -> torch.Tensor:
+        """``[3, *batch, m]`` (loc, scale, latent_scale) in the output dtype. Call under no_grad."""
+        if self.check_finite and x.is_floating_point():
+            self._check_finite(x, name)
+        predictor = self._predictor
+        if predictor is None or not self._cache_is_valid():
+            predictor = self._rebuild_cache()
+        feature = self.feature
+        if feature is None:
+            if x.shape[-1] != self.input_dim:
+                raise ValueError(
+                    f"GPPolicy: the input {name} has shape {tuple(x.shape)}, but the policy has input_dim="
+                    f"{self.input_dim} and no feature module, so it expects shape [..., {self.input_dim}]."
+                )
+            batch_shape = x.shape[:-1]
+            f = x.reshape(-1, self.input_dim) if x.ndim != 2 else x
+            if not f.is_floating_point():
+                f = f.to(torch.float64)
+        else:
+            obs_shape = self._obs_shape
+            if obs_shape is not None:
+                k = len(obs_shape)
+                if x.ndim < k or tuple(x.shape[x.ndim - k :]) != obs_shape:
+                    raise ValueError(
+                        f"GPPolicy: the input {name} has shape {tuple(x.shape)}, which does not end with the "
+                        f"observation shape {obs_shape} of the training data."
+                    )
+                batch_shape = x.shape[: x.ndim - k]
+                f = self._features(x.reshape(-1, *obs_shape))
+            else:  # feature module, no data yet: let the feature module handle the batch dims
+                f = self._features(x)
+                batch_shape = f.shape[:-1]
+                f = f.reshape(-1, f.shape[-1])
+            if f.ndim != 2 or f.shape[-1] != self.input_dim:
+                raise ValueError(
+                    f"GPPolicy: the feature module maps the input {name} of shape {tuple(x.shape)} to features of "
+                    f"shape {tuple(f.shape)}, but input_dim={self.input_dim}: set input_dim to the feature dimension."
+                )
+        out = _call_with_threads(self._threads_for(f.shape[0], 64), predictor.stacked, f)  # [3, m, N] float64
+        out_dtype = x.dtype if x.is_floating_point() else torch.get_default_dtype()
+        if out_dtype != torch.float64:
+            out = out.to(out_dtype)
+        out = out.transpose(1, 2)  # [3, N, m]
+        if self.action_dim > 1:
+            out = out.contiguous()
+        if len(batch_shape) != 1:
+            out = out.reshape(3, *batch_shape, self.action_dim)
+        return out
+
+    def predict(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Predictive ``(loc, scale, latent_scale)`` at observations ``x`` ``[*batch, *obs_shape]``.
+
+        Each output is ``[*batch, action_dim]`` in the float dtype of ``x`` (the default dtype for
+        integer ``x``), in output units: the mean, ``sqrt(var_f + noise)`` and ``sqrt(var_f)``.
+
+        Raises:
+            ValueError: for non-finite inputs or inputs of the wrong shape.
+        """
+        x = torch.as_tensor(x, device=self.device)
+        with torch.no_grad():
+            loc, scale, latent = self._predict_stacked(x, "'x'").unbind(0)
+        return loc, scale, latent
+
+    def _action(self, loc: torch.Tensor) -> torch.Tensor:
+        if self.action_mapping == "identity":
+            return loc.clone()
+        action = (loc > 0).long()
+        return action.squeeze(-1) if self.action_dim == 1 else action
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Reads ``in_keys`` and writes ``loc``, ``scale``, ``latent_scale`` and ``action``."""
+        in_keys = self.in_keys
+        if len(in_keys) == 1:
+            x = tensordict.get(in_keys[0])
+        else:
+            x = torch.cat([tensordict.get(k) for k in in_keys], -1)
+        with torch.no_grad():
+            loc, scale, latent = self._predict_stacked(x, self._in_key_names).unbind(0)
+            tensordict.set(self.loc_key, loc)
+            tensordict.set(self.scale_key, scale)
+            tensordict.set(self.latent_scale_key, latent)
+            tensordict.set(self.action_key, self._action(loc))
+        return tensordict
+
+    # ================================================================== fit
+    def fit(
+        self,
+        iterations: int | None = None,
+        *,
+        train_feature: bool = False,
+        optimizer: str = "lbfgs",
+        objective: str | None = None,
+    ) -> FitResult:
+        """Maximizes the exact marginal log-likelihood over the GP hyperparameters (warm start).
+
+        The feature standardization (``input_mean``/``input_std``) and target standardization
+        (``target_mean``/``target_std``) are recomputed from the current data first (a constant
+        feature or target gets std 1). Then ``torch.optim.LBFGS`` with a strong-Wolfe line search
+        runs from the current hyperparameters; a Cholesky failure is retried with the next jitter
+        level; any other failure (non-finite loss or gradient, a line search that makes no
+        progress, an optimizer exception) falls back to Adam. If everything fails the previous
+        hyperparameters and statistics are restored, a :class:`GPFitWarning` is emitted and the
+        result has ``success=False``: this method does not raise for numerical failures.
+
+        Args:
+            iterations (int, optional): maximum L-BFGS iterations (default ``fit_iterations`` for the
+                first fit, ``warm_fit_iterations`` afterwards).
+            train_feature (bool): joint (deep-kernel) training of the feature module. Not
+                implemented yet (raises ``NotImplementedError``); fit the feature separately.
+            optimizer (str): ``"lbfgs"`` (default, Adam as fallback) or ``"adam"``.
+            objective (str, optional): ``"fast"`` or ``"gpytorch"`` (default: the constructor's).
+
+        Returns:
+            FitResult: success flag, final loss, iterations, evaluations, seconds, message.
+
+        Raises:
+            RuntimeError: if there is no data.
+            NotImplementedError: for ``train_feature=True``.
+        """
+        return _call_with_threads(
+            self._threads_for(self.n_data, 512), self._fit, iterations, train_feature, optimizer, objective
+        )
+
+    def _fit(self, iterations, train_feature, optimizer, objective) -> FitResult:
+        t0 = time.perf_counter()
+        n = self.n_data
+        if n == 0:
+            raise RuntimeError(
+                "GPPolicy.fit() called with no training data (n_data == 0). Add data with "
+                "policy.set_data(X, Y) or policy.extend(X, Y) first; without data the policy predicts the prior."
+            )
+        if train_feature:
+            raise NotImplementedError(
+                "GPPolicy.fit(train_feature=True) (joint deep-kernel training of the feature module through the "
+                "marginal likelihood) is not implemented yet. Train the feature module separately and call "
+                "fit(train_feature=False); the prediction cache picks up new feature weights automatically. "
+                "(Hook: the objective is differentiable w.r.t. the standardized inputs, so joint training only "
+                "needs the feature outputs to keep their graph and the feature parameters in the optimizer.)"
+            )
+        if optimizer not in ("lbfgs", "adam"):
+            raise ValueError(f"GPPolicy.fit(optimizer={optimizer!r}): expected 'lbfgs' or 'adam'.")
+        objective = objective or self.objective
+        if objective not in _OBJECTIVES:
+            raise ValueError(f"GPPolicy.fit(objective={objective!r}): expected one of {_OBJECTIVES}.")
+        if iterations is None:
+            iterations = self.fit_iterations if int(self.num_fits) == 0 else self.warm_fit_iterations
+        iterations = int(iterations)
+
+        params = [p for p in self.gp.parameters() if p.requires_grad]
+        snapshot = [p.detach().clone() for p in params]
+        stats_names = ("input_mean", "input_std", "target_mean", "target_std")
+        old_stats = [getattr(self, k).clone() for k in stats_names]
+
+        with torch.no_grad():
+            F = self._train_features()
+            Y = self.train_targets[:n]
+            x_mean, x_std = F.mean(0), F.std(0, correction=0)
+            y_mean, y_std = Y.mean(0), Y.std(0, correction=0)
+            x_std = torch.where(x_std > 1e-12 * x_mean.abs().clamp_min(1.0), x_std, torch.ones_like(x_std))
+            y_std = torch.where(y_std > 1e-12 * y_mean.abs().clamp_min(1.0), y_std, torch.ones_like(y_std))
+            if int(self.num_fits) > 0:
+                # warm start from the previous hyperparameters *in output units*: the new statistics
+                # re-express the previous optimum instead of silently changing it
+                self._rescale_hyperparameters(old_stats, (x_mean, x_std, y_mean, y_std))
+            for name, val in zip(stats_names, (x_mean, x_std, y_mean, y_std)):
+                getattr(self, name).copy_(val)
+            Z = (F - x_mean) / x_std
+            Yt = ((Y - y_mean) / y_std).T.contiguous()
+        start = [p.detach().clone() for p in params]
+        self.gp.set_train_data(Z, Yt, strict=False)
+
+        messages: list[str] = []
+        evaluations = [0]
+        accepted = None
+        optimizers = ["lbfgs", "adam"] if optimizer == "lbfgs" else ["adam"]
+        self.gp.train()
+        try:
+            for opt_name in optimizers:
+                for jitter in self.jitter_levels:
+                    self._restore(params, start)
+                    try:
+                        loss, iters = self._run_optimizer(opt_name, params, Z, Yt, jitter, iterations, objective, evaluations)
+                        accepted = (opt_name, jitter, loss, iters)
+                        break
+                    except NotPSDError as err:
+                        messages.append(f"{opt_name} (jitter {jitter:g}): kernel matrix not positive definite ({_short(err)})")
+                        continue
+                    except (_AttemptFailed, RuntimeError, ValueError, ArithmeticError) as err:
+                        messages.append(f"{opt_name} (jitter {jitter:g}): {_short(err)}")
+                        break
+                if accepted is not None:
+                    break
+        finally:
+            self.gp.eval()
+
+        seconds = time.perf_counter() - t0
+        if accepted is None:
+            self._restore(params, snapshot)
+            with torch.no_grad():
+                for name, val in zip(stats_names, old_stats):
+                    getattr(self, name).copy_(val)
+            msg = (
+                "GPPolicy.fit() failed: " + "; ".join(messages) + ". The previous hyperparameters and normalization "
+                "statistics were restored (predictions use them with the current data); the next fit() tries again."
+            )
+            warnings.warn(msg, GPFitWarning, stacklevel=4)
+            result = FitResult(False, float("nan"), 0, evaluations[0], seconds, msg, None, None, n)
+        else:
+            opt_name, jitter, loss, iters = accepted
+            msg = (
+                f"{opt_name}: {iters} iterations ({evaluations[0]} evaluations), loss {loss:.6g}"
+                + (", converged" if (opt_name == "lbfgs" and iters < iterations) else ", iteration limit reached")
+            )
+            if messages:
+                msg = "; ".join(messages) + f"; then {msg}"
+                warnings.warn("GPPolicy.fit(): " + msg, GPFitWarning, stacklevel=4)
+            converged = opt_name == "lbfgs" and iters < iterations
+            result = FitResult(True, loss, iters, evaluations[0], seconds, msg, opt_name, jitter, n, converged)
+            with torch.no_grad():
+                self.num_fits.add_(1)
+        self._data_version += 1
+        self.last_fit = result
+        return result
+
+    def _rescale_hyperparameters(self, old_stats, new_stats) -> None:
+        """Re-expresses the GP hyperparameters for new standardization statistics (same function in output units)."""
+        ox_mean, ox_std, oy_mean, oy_std = old_stats
+        nx_mean, nx_std, ny_mean, ny_std = new_stats
+        gp, m, d = self.gp, self.action_dim, self.input_dim
+        kernel = gp.covar_module.base_kernel
+        constraint = kernel.raw_lengthscale_constraint
+        lb, ub = constraint.lower_bound, constraint.upper_bound
+        ls = kernel.lengthscale * (ox_std / nx_std).view(1, 1, d)
+        ls = torch.maximum(ls, lb * (1 + 1e-6) + 1e-12)
+        if torch.isfinite(ub).all():
+            ls = torch.minimum(ls, ub * (1 - 1e-6))
+        kernel.lengthscale = ls
+        var_ratio = (oy_std / ny_std).square()
+        gp.covar_module.outputscale = gp.covar_module.outputscale * var_ratio
+        lik = gp.likelihood
+        nlb = lik.noise_covar.raw_noise_constraint.lower_bound
+        lik.noise = torch.maximum(lik.noise * var_ratio.view(m, 1), nlb * (1 + 1e-6) + 1e-12)
+        if self.mean == "constant":
+            c = gp.mean_module.constant
+            gp.mean_module.constant.copy_((c * oy_std + oy_mean - ny_mean) / ny_std)
+        else:
+            w = gp.mean_module.weights.reshape(m, d)  # standardized units
+            b = gp.mean_module.bias.reshape(m)
+            w_raw = w * oy_std.unsqueeze(-1) / ox_std  # output units per feature unit
+            b_raw = oy_mean + oy_std * b - (w_raw * ox_mean).sum(-1)
+            w_new = w_raw * nx_std / ny_std.unsqueeze(-1)
+            b_new = (b_raw - ny_mean + (w_raw * nx_mean).sum(-1)) / ny_std
+            gp.mean_module.weights.copy_(w_new.view_as(gp.mean_module.weights))
+            gp.mean_module.bias.copy_(b_new.view_as(gp.mean_module.bias))
+
+    @staticmethod
+    def _restore(params: list[torch.Tensor], values: list[torch.Tensor]) -> None:
+        with torch.no_grad():
+            for p, v in zip(params, values):
+                p.copy_(v)
+
+    def _loss(self, Z: torch.Tensor, Yt: torch.Tensor, jitter: float, objective: str) -> torch.Tensor:
+        """Negative exact MLL per data point, summed over outputs."""
+        if objective == "fast":
+            return -exact_marginal_log_likelihood(self.gp, Z, Yt, jitter=jitter).sum()
+        mll = gpytorch.mlls.ExactMarginalLogLikelihood(self.gp.likelihood, self.gp)
+        with gpytorch.settings.cholesky_jitter(float_value=jitter, double_value=jitter), gpytorch.settings.max_cholesky_size(10**9):
+            return -mll(self.gp(Z), Yt).sum()
+
+    def _run_optimizer(self, opt_name, params, Z, Yt, jitter, iterations, objective, evaluations):
+        state = {"first": None, "first_grad": None}
+        records: list[tuple[float, list[torch.Tensor]]] = []  # (loss, parameters) of every evaluation
+
+        def closure():
+            opt.zero_grad(set_to_none=False)
+            loss = self._loss(Z, Yt, jitter, objective)
+            evaluations[0] += 1
+            if not torch.isfinite(loss):
+                raise _AttemptFailed(f"non-finite loss ({loss.item()})")
+            loss.backward()
+            for p in params:
+                if p.grad is not None and not torch.isfinite(p.grad).all():
+                    raise _AttemptFailed("non-finite gradient")
+            if state["first"] is None:
+                state["first"] = loss.item()
+                state["first_grad"] = max(float(p.grad.abs().max()) for p in params if p.grad is not None)
+            records.append((loss.item(), [p.detach().clone() for p in params]))
+            return loss
+
+        if opt_name == "lbfgs":
+            opt = torch.optim.LBFGS(
+                params,
+                lr=1.0,
+                max_iter=max(1, iterations),
+                max_eval=int(1.5 * iterations) + 2,
+                tolerance_grad=self.fit_tolerance_grad,
+                tolerance_change=self.fit_tolerance_change,
+                history_size=20,
+                line_search_fn="strong_wolfe",
+            )
+            opt.step(closure)
+            iters = int(opt.state[opt._params[0]].get("n_iter", 0))
+        else:
+            opt = torch.optim.Adam(params, lr=self.adam_lr)
+            best, best_vals = math.inf, None
+            iters = 0
+            for _ in range(max(1, self.adam_iterations)):
+                try:
+                    loss = closure().item()
+                except (_AttemptFailed, NotPSDError):
+                    if best_vals is None:
+                        raise
+                    break  # keep the best point seen so far
+                if loss < best:
+                    best, best_vals = loss, [p.detach().clone() for p in params]
+                opt.step()
+                iters += 1
+            try:
+                with torch.no_grad():
+                    final = self._loss(Z, Yt, jitter, objective).item()
+            except NotPSDError:
+                final = math.nan
+            evaluations[0] += 1
+            if best_vals is not None and not (math.isfinite(final) and final <= best):
+                self._restore(params, best_vals)
+        for p in params:
+            if not torch.isfinite(p).all():
+                raise _AttemptFailed("non-finite hyperparameters after the optimizer step")
+        final = None
+        for loss_value, values in reversed(records[-4:]):  # L-BFGS ends at an evaluated point
+            if all(torch.equal(p, v) for p, v in zip(params, values)):
+                final = loss_value
+                break
+        if final is None:
+            with torch.no_grad():
+                final = self._loss(Z, Yt, jitter, objective).item()
+            evaluations[0] += 1
+        if not math.isfinite(final):
+            raise _AttemptFailed(f"non-finite final loss ({final})")
+        first = state["first"]
+        if first is not None:
+            tol = 1e-9 * max(1.0, abs(first))
+            if final > first + tol:
+                raise _AttemptFailed(f"{opt_name} increased the loss from {first:.6g} to {final:.6g} (line search failed)")
+            if opt_name == "lbfgs" and final >= first - tol and state["first_grad"] > 100 * self.fit_tolerance_grad and iterations > 0:
+                raise _AttemptFailed(
+                    f"line search failed: no progress from loss {first:.6g} with gradient max-abs {state['first_grad']:.3g}"
+                )
+        return final, iters
+
+    # ================================================================== state dict / save / load
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
+        key = prefix + "train_inputs"
+        incoming = state_dict.get(key)
+        if isinstance(incoming, torch.Tensor) and tuple(incoming.shape) != tuple(self.train_inputs.shape):
+            if incoming.shape[:1] == self.train_inputs.shape[:1]:
+                if self._obs_shape is None and incoming.ndim >= 2 and incoming.shape[1:] != (0,):
+                    self._allocate_obs(tuple(incoming.shape[1:]), incoming.dtype)
+                elif incoming.ndim == 2 and incoming.shape[1] == 0:
+                    # the source had no observation shape yet (no data): keep ours, zeroed
+                    state_dict[key] = torch.zeros_like(self.train_inputs)
+            else:
+                error_msgs.append(
+                    f"GPPolicy: {key} has shape {tuple(incoming.shape)} in the state_dict but {tuple(self.train_inputs.shape)} "
+                    f"in this module: construct the module with the same capacity (state_dict capacity "
+                    f"{incoming.shape[0]}, this module {self.capacity}) and observation shape."
+                )
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)
+        self._data_version += 1
+        self._watched = False
+
+    def _apply(self, fn, *args, **kwargs):
+        out = super()._apply(fn, *args, **kwargs)
+        self._predictor = None
+        self._cache_key = None
+        return out
+
+    def config(self) -> dict[str, Any]:
+        """The constructor arguments (except ``feature`` and ``device``) as plain Python values."""
+        cfg = dict(self._config)
+        cfg["obs_shape"] = list(self._obs_shape) if self._obs_shape is not None else None
+        cfg["obs_dtype"] = _dtype_to_str(self.train_inputs.dtype)
+        return cfg
+
+    def save(self, path: str | Path) -> None:
+        """Writes the policy (config, data, statistics, hyperparameters, feature weights) to ``path``.
+
+        The file is ``torch.save`` of a dict of tensors and plain Python values (no pickled
+        classes), readable with ``torch.load(path, weights_only=True)``; see :meth:`load`.
+        """
+        feature = self.feature
+        if feature is None:
+            feature_cfg = None
+        elif isinstance(feature, FeatureScaling):
+            feature_cfg = feature.to_config()
+        else:
+            feature_cfg = {"type": "module", "class": f"{type(feature).__module__}.{type(feature).__qualname__}"}
+        payload = {
+            "format": _FORMAT,
+            "format_version": _FORMAT_VERSION,
+            "config": self.config(),
+            "feature": feature_cfg,
+            "state_dict": {k: v.detach().cpu().clone() for k, v in self.state_dict().items()},
+        }
+        torch.save(payload, str(path))
+
+    @classmethod
+    def load(cls, path: str | Path, feature: nn.Module | None = None, *, device: torch.device | str | None = None) -> "GPPolicy":
+        """Loads a policy written by :meth:`save` (``torch.load(..., weights_only=True)``: no code from the file runs).
+
+        Args:
+            path: the file.
+            feature (nn.Module, optional): the feature module instance, required when the policy was
+                saved with an arbitrary ``nn.Module`` feature (its weights are restored from the file).
+                A :class:`FeatureScaling` is rebuilt from its config when ``feature`` is None.
+            device: where to put the policy.
+
+        Raises:
+            ValueError: if the file is not a GPPolicy file, contains pickled objects, or needs ``feature=``.
+        """
+        try:
+            payload = torch.load(str(path), map_location="cpu", weights_only=True)
+        except pickle.UnpicklingError as err:
+            raise ValueError(
+                f"GPPolicy.load({str(path)!r}): refusing to load: the file contains objects other than tensors and "
+                "plain Python values (torch.load(weights_only=True) rejected it). Files written by GPPolicy.save() "
+                f"never do; this one was written by something else or was tampered with. ({_short(err)})"
+            ) from err
+        if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
+            raise ValueError(f"GPPolicy.load({str(path)!r}): not a GPPolicy file (written by GPPolicy.save()).")
+        if payload.get("format_version", 0) > _FORMAT_VERSION:
+            raise ValueError(
+                f"GPPolicy.load({str(path)!r}): file format version {payload.get('format_version')} is newer than this "
+                f"library's ({_FORMAT_VERSION}); upgrade torchrl-devdagger."
+            )
+        cfg = dict(payload["config"])
+        feature_cfg = payload.get("feature")
+        if feature is None and feature_cfg is not None:
+            if feature_cfg.get("type") == "FeatureScaling":
+                feature = FeatureScaling.from_config(feature_cfg)
+            else:
+                raise ValueError(
+                    f"GPPolicy.load({str(path)!r}): the policy was saved with a feature module of class "
+                    f"{feature_cfg.get('class')!r}; construct one and pass it: GPPolicy.load(path, feature=MyFeature(...)). "
+                    "Its weights are restored from the file."
+                )
+        if feature is not None and feature_cfg is None:
+            raise ValueError(
+                f"GPPolicy.load({str(path)!r}): the policy was saved without a feature module, but feature= was given."
+            )
+        cfg["in_keys"] = [_plain_to_key(k) for k in cfg["in_keys"]]
+        for k in ("loc_key", "scale_key", "latent_scale_key", "action_key"):
+            cfg[k] = _plain_to_key(cfg[k])
+        cfg["obs_dtype"] = _str_to_dtype(cfg["obs_dtype"]) if cfg.get("obs_dtype") else None
+        if feature is None:
+            cfg["obs_shape"] = None
+        cfg["jitter_levels"] = tuple(cfg["jitter_levels"])
+        policy = cls(feature=feature, device=None, **cfg)
+        policy.load_state_dict(payload["state_dict"])
+        if device is not None:
+            policy.to(device)
+        return policy
+
+    def extra_repr(self) -> str:
+        return (
+            f"input_dim={self.input_dim}, action_dim={self.action_dim}, mean={self.mean!r}, "
+            f"action_mapping={self.action_mapping!r}, n_data={self.n_data}, capacity={self.capacity}"
+        )
+
+
+def _call_with_threads(threads: int | None, fn, *args):
+    """``fn(*args)`` with ``torch.set_num_threads(threads)`` (restored); ``threads=None`` leaves torch alone."""
+    if threads is None:
+        return fn(*args)
+    prev = torch.get_num_threads()
+    if prev == threads:
+        return fn(*args)
+    torch.set_num_threads(threads)
+    try:
+        return fn(*args)
+    finally:
+        torch.set_num_threads(prev)
+
+
+def _short(err: BaseException, limit: int = 200) -> str:
+    text = f"{type(err).__name__}: {err}"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
