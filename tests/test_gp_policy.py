@@ -281,13 +281,16 @@ def test_batch_dims_and_discrete_mapping():
 
 def test_custom_keys_and_nested_in_key():
     X = torch.rand(20, 2)
-    policy = GPPolicy(2, in_keys=[("agent", "obs")], loc_key="mu", scale_key="sigma", latent_scale_key="sigma_f", action_key=("agent", "act"))
+    policy = GPPolicy(2, in_keys=[("agent", "obs")], loc_key="mu", scale_key="sigma", latent_scale_key="sigma_f",
+                      action_key=("agent", "act"), prior_std_key=("agent", "prior"), latent_prior_std_key=None)
     policy.set_data(X, _targets(X))
     policy.fit()
     td = policy(TensorDict({"agent": {"obs": torch.rand(4, 2)}}, batch_size=[4]))
-    for key in ("mu", "sigma", "sigma_f", ("agent", "act")):
+    for key in ("mu", "sigma", "sigma_f", ("agent", "act"), ("agent", "prior")):
         assert td.get(key).shape == (4, 1)
-    assert policy.out_keys == ["mu", "sigma", "sigma_f", ("agent", "act")]
+    torch.testing.assert_close(td["agent", "prior"], policy.prior_std.float().expand(4, 1))
+    assert "latent_prior_std" not in td.keys()
+    assert policy.out_keys == ["mu", "sigma", "sigma_f", ("agent", "act"), ("agent", "prior")]
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
@@ -784,3 +787,54 @@ def test_feature_scaling_config_and_forward():
     policy.fit()
     torch.testing.assert_close(policy.input_mean, feat(X.double()).mean(0))
     assert policy.predict(torch.randn(3, 5, 4))[0].shape == (3, 5, 1)
+
+
+# ---------------------------------------------------------------- fixed normalization options
+def test_fixed_normalization_options_keep_units():
+    torch.manual_seed(0)
+    X = torch.randn(12, 2)
+    Y = 0.3 * X[:, :1] - 0.2 * X[:, 1:] + 0.01 * torch.randn(12, 1)
+    policy = GPPolicy(2, mean="linear", input_normalization="none", target_scale=0.5,
+                      initial_lengthscale=[2.0, 3.0], lengthscale_prior=None)
+    torch.testing.assert_close(policy.lengthscale, torch.tensor([[2.0, 3.0]], dtype=torch.float64))
+    # Before any fit the prior is on the fixed target scale.
+    assert policy.prior_std.item() == pytest.approx(0.5 * (1.0 + 1e-2) ** 0.5, rel=1e-6)
+    policy.set_data(X, Y)
+    assert policy.fit().success
+    assert torch.equal(policy.input_mean, torch.zeros(2, dtype=torch.float64))
+    assert torch.equal(policy.input_std, torch.ones(2, dtype=torch.float64))
+    assert torch.equal(policy.target_std, torch.full((1,), 0.5, dtype=torch.float64))
+
+
+def test_linear_mean_without_bias_passes_through_the_origin():
+    torch.manual_seed(1)
+    X = torch.randn(15, 2) + 3.0  # data far from the origin, and not centred
+    Y = 0.5 * X[:, :1] + 0.1 * X[:, 1:] + 2.0
+
+    def offset(policy):
+        """The mean function's value at the origin, in output units."""
+        w = policy.gp.mean_module.weights.reshape(-1) * policy.target_std / policy.input_std
+        b = policy.gp.mean_module.bias.reshape(-1)
+        return (policy.target_mean + policy.target_std * b - (w * policy.input_mean).sum()).item()
+
+    for normalization in ("data", "none"):
+        policy = GPPolicy(2, mean="linear", mean_bias=False, input_normalization=normalization)
+        policy.set_data(X, Y)
+        assert policy.fit().success
+        assert abs(offset(policy)) < 1e-12
+        with_bias = GPPolicy(2, mean="linear", input_normalization=normalization)
+        with_bias.set_data(X, Y)
+        assert with_bias.fit().success
+        assert abs(offset(with_bias)) > 0.5
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"input_normalization": "minmax"}, "input_normalization"),
+    ({"target_scale": 0.0}, "target_scale"),
+    ({"target_scale": float("nan")}, "target_scale"),
+    ({"initial_lengthscale": [1.0, 2.0, 3.0]}, "initial_lengthscale"),
+    ({"initial_lengthscale": -1.0}, "initial_lengthscale"),
+])
+def test_normalization_options_are_checked(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        GPPolicy(2, **kwargs)

@@ -149,6 +149,11 @@ class GPPolicy(TensorDictModuleBase):
         in_keys (sequence of NestedKey): the observation key(s). Several keys are
             concatenated along the last dimension. Defaults to ``("observation",)``.
         loc_key, scale_key, latent_scale_key, action_key (NestedKey): output keys.
+        prior_std_key, latent_prior_std_key (NestedKey, optional): where ``prior_std`` and
+            ``latent_prior_std`` are written (expanded to the batch, from the prediction cache, so
+            an uncertainty gate downstream reads the threshold of the novice that acted: it
+            follows every refit and travels with the data). ``None`` writes nothing. Defaults to
+            ``"prior_std"`` and ``"latent_prior_std"``.
         action_mapping (str): ``"identity"`` (continuous, ``action = loc``) or ``"discrete"``.
         feature (nn.Module, optional): applied to the observations before the GP (e.g.
             :class:`FeatureScaling`, or a CNN for pixels); its output ``[N, input_dim]`` is
@@ -172,6 +177,21 @@ class GPPolicy(TensorDictModuleBase):
         initial_noise (float): noise variance before the first fit (standardized units, which
             are output units before the first fit). Defaults to 1e-2.
         initial_outputscale (float): outputscale before the first fit. Defaults to 1.0.
+        initial_lengthscale (float or sequence of float, optional): lengthscales before the
+            first fit (GP input units), one for all dims or one per dim. Defaults to the
+            prior's median (or 1).
+        input_normalization (str): ``"data"`` (default): GP inputs are the features standardized
+            by their mean and std at fit time; ``"none"``: the features as they are (use with a
+            fixed, meaningful feature scaling: with a handful of points data statistics are
+            unstable, and a new point would move every lengthscale in feature units).
+        target_scale (float, optional): ``None`` (default) standardizes the targets by their
+            mean and std at fit time; a number fixes the target unit instead (targets are
+            divided by it, mean 0), so the prior before and after the first fits is on the
+            expert's own scale.
+        mean_bias (bool): with ``mean="linear"``, whether the linear mean has a learned offset.
+            ``False`` keeps it at 0 in output units (a mean function through the origin, as for
+            an expert that is odd in its inputs; inputs and targets are then scaled but not
+            centred). Defaults to ``True``.
         lengthscale_prior (str or None): ``"default"`` (log-normal, median ``sqrt(input_dim)``
             in standardized input units) or None. Defaults to ``"default"``.
         lengthscale_upper_bound (float, optional): upper bound of the lengthscales (standardized
@@ -216,6 +236,8 @@ class GPPolicy(TensorDictModuleBase):
         scale_key: NestedKey = "scale",
         latent_scale_key: NestedKey = "latent_scale",
         action_key: NestedKey = "action",
+        prior_std_key: NestedKey | None = "prior_std",
+        latent_prior_std_key: NestedKey | None = "latent_prior_std",
         action_mapping: str = "identity",
         feature: nn.Module | None = None,
         mean: str = "constant",
@@ -232,6 +254,10 @@ class GPPolicy(TensorDictModuleBase):
         noise_lower_bound: float = 1e-4,
         initial_noise: float = 1e-2,
         initial_outputscale: float = 1.0,
+        initial_lengthscale: float | Sequence[float] | None = None,
+        input_normalization: str = "data",
+        target_scale: float | None = None,
+        mean_bias: bool = True,
         lengthscale_prior: str | None = "default",
         lengthscale_lower_bound: float = 1e-3,
         lengthscale_upper_bound: float | None = None,
@@ -257,6 +283,10 @@ class GPPolicy(TensorDictModuleBase):
             raise ValueError(f"GPPolicy(capacity={capacity!r}): capacity must be a positive int (maximum number of training points).")
         if not (num_threads is None or num_threads == "auto" or (isinstance(num_threads, int) and num_threads >= 1)):
             raise ValueError(f"GPPolicy(num_threads={num_threads!r}): expected 'auto', None or a positive int.")
+        if input_normalization not in ("data", "none"):
+            raise ValueError(f"GPPolicy(input_normalization={input_normalization!r}): expected 'data' or 'none'.")
+        if target_scale is not None and not (math.isfinite(float(target_scale)) and float(target_scale) > 0):
+            raise ValueError(f"GPPolicy(target_scale={target_scale!r}): expected None or a finite number > 0.")
         if lengthscale_prior not in ("default", None):
             raise ValueError(f"GPPolicy(lengthscale_prior={lengthscale_prior!r}): expected 'default' or None.")
         if feature is not None and not isinstance(feature, nn.Module):
@@ -300,7 +330,11 @@ class GPPolicy(TensorDictModuleBase):
         self.scale_key = unravel_key(scale_key)
         self.latent_scale_key = unravel_key(latent_scale_key)
         self.action_key = unravel_key(action_key)
-        self.out_keys = [self.loc_key, self.scale_key, self.latent_scale_key, self.action_key]
+        self.prior_std_key = None if prior_std_key is None else unravel_key(prior_std_key)
+        self.latent_prior_std_key = None if latent_prior_std_key is None else unravel_key(latent_prior_std_key)
+        self.out_keys = [self.loc_key, self.scale_key, self.latent_scale_key, self.action_key] + [
+            k for k in (self.prior_std_key, self.latent_prior_std_key) if k is not None
+        ]
         self._in_key_names = ", ".join(repr(k) for k in self.in_keys)
 
         self._config = {
@@ -311,6 +345,8 @@ class GPPolicy(TensorDictModuleBase):
             "scale_key": _key_to_plain(scale_key),
             "latent_scale_key": _key_to_plain(latent_scale_key),
             "action_key": _key_to_plain(action_key),
+            "prior_std_key": None if prior_std_key is None else _key_to_plain(prior_std_key),
+            "latent_prior_std_key": None if latent_prior_std_key is None else _key_to_plain(latent_prior_std_key),
             "action_mapping": action_mapping,
             "mean": mean,
             "capacity": capacity,
@@ -323,6 +359,13 @@ class GPPolicy(TensorDictModuleBase):
             "noise_lower_bound": float(noise_lower_bound),
             "initial_noise": float(initial_noise),
             "initial_outputscale": float(initial_outputscale),
+            "initial_lengthscale": (
+                None if initial_lengthscale is None
+                else [float(v) for v in (initial_lengthscale if isinstance(initial_lengthscale, (list, tuple)) else [initial_lengthscale])]
+            ),
+            "input_normalization": input_normalization,
+            "target_scale": None if target_scale is None else float(target_scale),
+            "mean_bias": bool(mean_bias),
             "lengthscale_prior": lengthscale_prior,
             "lengthscale_lower_bound": float(lengthscale_lower_bound),
             "lengthscale_upper_bound": None if lengthscale_upper_bound is None else float(lengthscale_upper_bound),
@@ -347,7 +390,22 @@ class GPPolicy(TensorDictModuleBase):
             lengthscale_upper_bound=lengthscale_upper_bound,
             initial_outputscale=initial_outputscale,
         ).to(torch.float64)
+        if initial_lengthscale is not None:
+            values = torch.as_tensor(initial_lengthscale, dtype=torch.float64).reshape(-1)
+            if values.numel() not in (1, input_dim) or not (values > 0).all():
+                raise ValueError(
+                    f"GPPolicy(initial_lengthscale={initial_lengthscale!r}): pass one positive float or {input_dim} of them."
+                )
+            kernel = self.gp.covar_module.base_kernel
+            kernel.lengthscale = values.expand(input_dim).expand_as(kernel.lengthscale).clone()
         self.gp.eval()
+        self.input_normalization = input_normalization
+        self.target_scale = None if target_scale is None else float(target_scale)
+        self.mean_bias = bool(mean_bias)
+        if mean == "linear" and not self.mean_bias:
+            # A frozen offset: fit() optimizes only parameters that require grad, and the
+            # standardization rescaling keeps its output-unit value (0) when statistics move.
+            self.gp.mean_module.bias.requires_grad_(False)
 
         # ---------------------------------------------------------------- buffers
         f64 = torch.float64
@@ -365,7 +423,9 @@ class GPPolicy(TensorDictModuleBase):
         self.register_buffer("input_mean", torch.zeros(input_dim, dtype=f64))
         self.register_buffer("input_std", torch.ones(input_dim, dtype=f64))
         self.register_buffer("target_mean", torch.zeros(action_dim, dtype=f64))
-        self.register_buffer("target_std", torch.ones(action_dim, dtype=f64))
+        self.register_buffer(
+            "target_std", torch.full((action_dim,), 1.0 if target_scale is None else float(target_scale), dtype=f64)
+        )
         self.register_buffer("num_fits", torch.zeros((), dtype=torch.long))
 
         # ---------------------------------------------------------------- caches
@@ -828,6 +888,12 @@ class GPPolicy(TensorDictModuleBase):
             tensordict.set(self.scale_key, scale)
             tensordict.set(self.latent_scale_key, latent)
             tensordict.set(self.action_key, self._action(loc))
+            if self.prior_std_key is not None or self.latent_prior_std_key is not None:
+                predictor = self._predictor  # the cache the call above used
+                if self.prior_std_key is not None:
+                    tensordict.set(self.prior_std_key, predictor.prior_std.to(loc.dtype).expand(loc.shape))
+                if self.latent_prior_std_key is not None:
+                    tensordict.set(self.latent_prior_std_key, predictor.latent_prior_std.to(loc.dtype).expand(loc.shape))
         return tensordict
 
     # ================================================================== fit
@@ -906,6 +972,14 @@ class GPPolicy(TensorDictModuleBase):
             y_mean, y_std = Y.mean(0), Y.std(0, correction=0)
             x_std = torch.where(x_std > 1e-12 * x_mean.abs().clamp_min(1.0), x_std, torch.ones_like(x_std))
             y_std = torch.where(y_std > 1e-12 * y_mean.abs().clamp_min(1.0), y_std, torch.ones_like(y_std))
+            if self.input_normalization == "none":
+                x_mean, x_std = torch.zeros_like(x_mean), torch.ones_like(x_std)
+            if self.target_scale is not None:
+                y_mean, y_std = torch.zeros_like(y_mean), torch.full_like(y_std, self.target_scale)
+            if self.mean == "linear" and not self.mean_bias:
+                # Scale without centering, so that a zero offset in standardized units is a zero
+                # offset in output units, whatever the weights become.
+                x_mean, y_mean = torch.zeros_like(x_mean), torch.zeros_like(y_mean)
             if int(self.num_fits) > 0:
                 # warm start from the previous hyperparameters *in output units*: the new statistics
                 # re-express the previous optimum instead of silently changing it
@@ -1197,6 +1271,9 @@ class GPPolicy(TensorDictModuleBase):
                 f"GPPolicy.load({str(path)!r}): the policy was saved without a feature module, but feature= was given."
             )
         cfg["in_keys"] = [_plain_to_key(k) for k in cfg["in_keys"]]
+        for k in ("prior_std_key", "latent_prior_std_key"):
+            if cfg.get(k) is not None:
+                cfg[k] = _plain_to_key(cfg[k])
         for k in ("loc_key", "scale_key", "latent_scale_key", "action_key"):
             cfg[k] = _plain_to_key(cfg[k])
         cfg["obs_dtype"] = _str_to_dtype(cfg["obs_dtype"]) if cfg.get("obs_dtype") else None

@@ -1,0 +1,96 @@
+"""Speed of the state-based DevDAgger loop: steps/s and where the time goes.
+
+Runs a 1000-step DevDAgger collection (paper protocol env, PID expert, the recipe's GP novice and
+gate configs, refit every 30 steps) inside TorchRL's collector, timing each part with wrappers around the policy call, the
+gate, the expert and the refit. "env + loop" is the rest: the gymnasium step, TorchRL's
+transforms, the collector and the trainer's bookkeeping.
+
+Usage: ``python bench/devdagger_loop.py [--frames 1000] [--seed 0] [--novice gp] [--gate uncertainty]``
+"""
+from __future__ import annotations
+
+import argparse
+import time
+import warnings
+
+import torch
+
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from torchrl_devdagger.dagger import DAggerTrainer, ExpertQueryTransform, LabelledReplayBuffer
+from torchrl_devdagger.envs import make_cartpole_env
+from torchrl_devdagger.experts import PIDExpert
+from torchrl_devdagger.factories import make_gate_from_config, make_learner
+
+CONF = Path(__file__).resolve().parents[1] / "recipes" / "conf"
+
+
+class Timed:
+    """Wraps a callable and adds up the seconds spent in it."""
+
+    def __init__(self, fn):
+        self.fn, self.seconds, self.calls = fn, 0.0, 0
+
+    def __call__(self, *args, **kwargs):
+        start = time.perf_counter()
+        try:
+            return self.fn(*args, **kwargs)
+        finally:
+            self.seconds += time.perf_counter() - start
+            self.calls += 1
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=1000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--novice", default="gp", help="a config of recipes/conf/novice (gp, gp_paper)")
+    parser.add_argument("--gate", default="uncertainty", help="a config of recipes/conf/gate")
+    args = parser.parse_args()
+    warnings.filterwarnings("ignore")
+    torch.manual_seed(args.seed)
+
+    expert = PIDExpert()
+    gate = make_gate_from_config(OmegaConf.to_container(OmegaConf.load(CONF / "gate" / f"{args.gate}.yaml")), seed=args.seed)
+    env = make_cartpole_env(max_steps=100, seed=args.seed)
+    env.append_transform(ExpertQueryTransform(expert, gate))
+    learner = make_learner(OmegaConf.to_container(OmegaConf.load(CONF / "novice" / f"{args.novice}.yaml")))
+    policy_timer = Timed(learner.policy.forward)
+    learner.policy.forward = policy_timer
+    gate_timer = Timed(gate.decide)
+    gate.decide = gate_timer
+    expert_timer = Timed(expert.forward)
+    expert.forward = expert_timer
+    refit_timer = Timed(learner.refit)
+    learner.refit = refit_timer
+    condition_timer = Timed(learner.condition)
+    learner.condition = condition_timer
+
+    trainer = DAggerTrainer(env, learner, LabelledReplayBuffer(5000), total_frames=args.frames, refit_every=30, progress=False)
+    start = time.perf_counter()
+    result = trainer.train()
+    wall = time.perf_counter() - start
+
+    parts = {
+        "policy call (GP novice)": policy_timer,
+        "gate": gate_timer,
+        "expert (every step)": expert_timer,
+        "conditioning on new labels": condition_timer,
+        "refit (hyperparameters)": refit_timer,
+    }
+    accounted = sum(t.seconds for t in parts.values())
+    print(f"state DevDAgger, {result.frames} collection steps, {result.expert_labels} labels, "
+          f"{result.refits} refits, torch threads {torch.get_num_threads()}")
+    print(f"wall {wall:.2f} s  ->  {result.frames / wall:.0f} steps/s   (target: <= 10 s for 1000 steps)")
+    print(f"{'part':<30}{'seconds':>9}{'share':>8}{'calls':>7}{'ms/call':>9}")
+    for name, timer in parts.items():
+        print(f"{name:<30}{timer.seconds:>9.2f}{timer.seconds / wall:>8.0%}{timer.calls:>7}"
+              f"{1e3 * timer.seconds / max(timer.calls, 1):>9.3f}")
+    rest = wall - accounted
+    print(f"{'env + loop (the rest)':<30}{rest:>9.2f}{rest / wall:>8.0%}")
+
+
+if __name__ == "__main__":
+    main()

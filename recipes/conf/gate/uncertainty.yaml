@@ -1,0 +1,6 @@
+# DevDAgger: query iff std > alpha * prior std (this project's default rule; see README "Results").
+name: uncertainty
+alpha: 0.7
+std: latent              # predictive (the paper's) | latent: the noise-free std of f
+prior: total             # total: sqrt(outputscale + noise) | latent: sqrt(outputscale); null: total for predictive, latent for latent
+warmup_steps: 20         # the expert drives and labels the first steps (counted apart as forced labels); 0: none

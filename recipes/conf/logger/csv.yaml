@@ -1,0 +1,2 @@
+backend: csv             # csv | tensorboard | wandb | none
+exp_name: ${hydra:job.config_name}

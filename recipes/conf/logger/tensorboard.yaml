@@ -1,0 +1,2 @@
+backend: tensorboard
+exp_name: ${hydra:job.config_name}

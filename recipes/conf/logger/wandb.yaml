@@ -1,0 +1,2 @@
+backend: wandb
+exp_name: ${hydra:job.config_name}

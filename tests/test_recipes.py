@@ -1,0 +1,137 @@
+"""The recipes, end to end with tiny overrides, their config checks, and kill-and-resume."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_devdagger.modules import GPPolicy
+from torchrl_devdagger.recipe import run_recipe
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["protocol=paper", "protocol.eval_episodes=2", "progress=false", "logger=csv"]
+
+
+def _run(recipe: str, run_dir: Path, *overrides: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, str(ROOT / "recipes" / recipe / f"{recipe}.py"), *TINY, f"hydra.run.dir={run_dir}", *overrides]
+    env = {**os.environ, "SDL_VIDEODRIVER": "dummy"}
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def _config(**changes):
+    cfg = {
+        "seed": 0,
+        "protocol": {"name": "paper", "max_steps": 100, "eval_random_action_prob": 0.2, "eval_episodes": 2,
+                     "train_frames": 60, "bc_demo_steps": 30},
+        "novice": {"kind": "gp", "features": "paper", "mean": "constant"},
+        "gate": {"name": "uncertainty", "alpha": 0.7, "std": "predictive"},
+        "collector": {"total_frames": None, "refit_every": 30, "execute_expert": True},
+        "env": {"name": "CartPole-v1"},
+        "expert": {"name": "pid"},
+        "dataset": {"max_size": 500, "label_mode": "expert"},
+        "logger": {"backend": "none"},
+        "progress": False,
+    }
+    for dotted, value in changes.items():
+        *parents, leaf = dotted.split("__")
+        node = cfg
+        for p in parents:
+            node = node[p]
+        node[leaf] = value
+    return cfg
+
+
+@pytest.mark.parametrize(
+    "change,field",
+    [
+        ({"gate__alpha": 0.0}, "gate.alpha"),
+        ({"gate__alpha": -0.5}, "gate.alpha"),
+        ({"collector__refit_every": 0}, "collector.refit_every"),
+        ({"gate__name": "ensemble"}, "gate.name"),
+        ({"env__name": "Pendulum-v1"}, "env.name"),
+        ({"protocol__name": "table9"}, "protocol.name"),
+        ({"expert__name": "mpc"}, "expert.name"),
+        ({"novice__kind": "svm"}, "novice.kind"),
+    ],
+)
+def test_config_errors_fail_before_any_work(tmp_path, change, field):
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        run_recipe(_config(**change), tmp_path / "run")
+    assert not (tmp_path / "run").exists(), "nothing should be written for a bad config"
+
+
+def test_run_recipe_in_process_writes_results(tmp_path):
+    results = run_recipe(_config(), tmp_path)
+    on_disk = json.loads((tmp_path / "results.json").read_text())
+    assert on_disk["expert_labels"] == results["expert_labels"] > 0
+    for name in ("novice", "expert", "random"):
+        assert len(on_disk[name]["episode_lengths"]) == 2
+        assert 0 < on_disk[name]["mean_balanced_duration"] <= 100
+    assert on_disk["train"]["frames"] == 60
+    assert set(on_disk["eval_seeds"]).isdisjoint({0})
+    novice = GPPolicy.load(tmp_path / "novice.pt")
+    assert novice.n_data == results["expert_labels"]
+    td = novice(TensorDict(observation=torch.tensor([[0.0, 0.0, 0.05, 0.0]]), batch_size=[1]))
+    assert int(td["action"]) == 1  # leaning right: push right, as the PID does
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("recipe,extra", [
+    ("devdagger", ["collector.total_frames=90"]),
+    ("dagger", ["collector.total_frames=90", "gate.gamma=0.99"]),
+    ("bc", ["protocol.bc_demo_steps=60"]),
+    ("bc", ["protocol.bc_demo_steps=60", "novice=mlp", "novice.epochs=50"]),
+])
+def test_recipe_end_to_end(tmp_path, recipe, extra):
+    proc = _run(recipe, tmp_path, *extra)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert {"expert_labels", "novice", "expert", "random"} <= set(results)
+    for name in ("novice", "expert", "random"):
+        assert {"mean_balanced_duration", "ci95", "episode_lengths"} <= set(results[name])
+    assert "balanced duration" in proc.stdout
+    assert (tmp_path / "novice.pt").exists() and (tmp_path / "logs").exists()
+    if recipe == "dagger":
+        assert results["expert_labels"] == 90, "vanilla DAgger labels every visited state"
+    if recipe == "bc":
+        assert results["expert_labels"] == 60 and results["train"]["expert_steps"] == 60
+
+
+@pytest.mark.slow
+def test_killed_run_resumes_to_the_same_result(tmp_path):
+    overrides = ["collector.total_frames=600", "collector.refit_every=30", "gate.std=latent"]
+    reference = _run("devdagger", tmp_path / "reference", *overrides)
+    assert reference.returncode == 0, reference.stderr[-3000:]
+
+    run_dir = tmp_path / "killed"
+    cmd = [sys.executable, str(ROOT / "recipes/devdagger/devdagger.py"), *TINY, *overrides, f"hydra.run.dir={run_dir}"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    checkpoint = run_dir / "checkpoint" / "checkpoint.pt"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            if torch.load(checkpoint, weights_only=True)["result"]["frames"] >= 150:
+                break
+        except (FileNotFoundError, RuntimeError, EOFError):
+            pass  # not written yet, or being replaced
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (run_dir / "results.json").exists()
+
+    resumed = _run("devdagger", tmp_path / "unused", *overrides, f"resume={run_dir}")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    expected = json.loads((tmp_path / "reference" / "results.json").read_text())
+    got = json.loads((run_dir / "results.json").read_text())
+    assert got["expert_labels"] == expected["expert_labels"]
+    assert got["train"]["labels_per_batch"] == expected["train"]["labels_per_batch"]
+    assert got["novice"] == expected["novice"]

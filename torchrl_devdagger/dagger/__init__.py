@@ -1,0 +1,44 @@
+"""The DAgger loop: expert-query transform, gates, aggregated dataset, novice learners, trainer."""
+from torchrl_devdagger.dagger.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_devdagger.dagger.dataset import LABEL_MODES, LabelledReplayBuffer
+from torchrl_devdagger.dagger.gates import (
+    GATES,
+    AlwaysQuery,
+    BetaMixtureGate,
+    Gate,
+    GateDecision,
+    NeverQuery,
+    RandomGate,
+    UncertaintyGate,
+    WarmupGate,
+    make_gate,
+)
+from torchrl_devdagger.dagger.learners import ActionFromLoc, GPLearner, MLPLearner, NoviceLearner
+from torchrl_devdagger.dagger.query_transform import ExpertQueryTransform
+from torchrl_devdagger.dagger.trainer import DAggerTrainer, TrainResult, find_query_transform
+
+__all__ = [
+    "ActionFromLoc",
+    "AlwaysQuery",
+    "BetaMixtureGate",
+    "CheckpointError",
+    "DAggerTrainer",
+    "ExpertQueryTransform",
+    "GATES",
+    "GPLearner",
+    "Gate",
+    "GateDecision",
+    "LABEL_MODES",
+    "LabelledReplayBuffer",
+    "MLPLearner",
+    "NeverQuery",
+    "NoviceLearner",
+    "RandomGate",
+    "TrainResult",
+    "UncertaintyGate",
+    "WarmupGate",
+    "find_query_transform",
+    "load_checkpoint",
+    "make_gate",
+    "save_checkpoint",
+]

@@ -1,0 +1,273 @@
+"""Gates: the decision rule of a DAgger variant, one small class each.
+
+A gate looks at one step of data (the policy's outputs for a batch of envs) and returns a
+:class:`GateDecision`: which envs query the expert for a label, which envs execute the expert's
+action, and the threshold in force. :class:`~torchrl_devdagger.dagger.ExpertQueryTransform` applies
+it inside the env, so the rule runs in TorchRL's collector loop.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+
+from torchrl_devdagger._validation import check_choice, check_int, check_positive, check_probability
+
+__all__ = [
+    "AlwaysQuery",
+    "BetaMixtureGate",
+    "Gate",
+    "GateDecision",
+    "NeverQuery",
+    "RandomGate",
+    "UncertaintyGate",
+    "WarmupGate",
+    "GATES",
+    "make_gate",
+]
+
+
+@dataclass
+class GateDecision:
+    """What a gate decided for one step of a batch of envs (all tensors of shape ``batch``).
+
+    Attributes:
+        query: the expert labels this state.
+        execute_expert: the env executes the expert's action instead of the novice's.
+        threshold: the std threshold in force (``nan`` for gates that use none).
+        forced: queries made regardless of the rule (a warm-up), reported apart; ``None`` for none.
+    """
+
+    query: torch.Tensor
+    execute_expert: torch.Tensor
+    threshold: torch.Tensor
+    forced: torch.Tensor | None = None
+
+
+class Gate:
+    """Base class: ``decide(tensordict) -> GateDecision``; stateful gates save their state."""
+
+    #: Whether the gate decides the expert's takeover apart from its queries (vanilla DAgger),
+    #: so that ``ExpertQueryTransform(execute_expert=False)`` still honours it.
+    decides_takeover: bool = False
+
+    def decide(self, tensordict: TensorDictBase) -> GateDecision:
+        raise NotImplementedError
+
+    def state_dict(self) -> dict[str, Any]:
+        """State to checkpoint (random generators, counters)."""
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restores what :meth:`state_dict` returned."""
+
+    @staticmethod
+    def _constant(tensordict: TensorDictBase, value: bool) -> torch.Tensor:
+        return torch.full(tensordict.batch_size, value, dtype=torch.bool, device=tensordict.device)
+
+    @staticmethod
+    def _no_threshold(tensordict: TensorDictBase) -> torch.Tensor:
+        return torch.full(tensordict.batch_size, math.nan, device=tensordict.device)
+
+
+class _RandomGate(Gate):
+    """A gate with its own seeded generator, checkpointed with it."""
+
+    def __init__(self, seed: int | None):
+        self.generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
+
+    def _uniform(self, tensordict: TensorDictBase) -> torch.Tensor:
+        return torch.rand(tensordict.batch_size, generator=self.generator).to(tensordict.device)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.generator.set_state(state["generator"])
+
+
+class UncertaintyGate(Gate):
+    """DevDAgger's rule: query iff the novice's std exceeds ``alpha`` times a prior std.
+
+    ``std`` picks the std compared, ``prior`` the reference it is compared with:
+
+    - ``std="predictive"``, ``prior="total"`` (the paper's): ``scale > alpha * sqrt(outputscale +
+      noise)``, with ``scale`` the predictive std of the likelihood.
+    - ``std="latent"``, ``prior="latent"``: ``latent_scale > alpha * sqrt(outputscale)``, the
+      noise-free std of f against its own prior. It measures only distance to the data.
+    - ``std="latent"``, ``prior="total"``: ``latent_scale > alpha * sqrt(outputscale + noise)``.
+      It queries where the GP is uncertain about f by more than a fraction of the total prior
+      spread, so once a fit finds that the expert's labels are mostly explained by the mean and
+      the rest is noise (the PID's unobservable integral term), it stops asking.
+
+    A GP whose fitted noise dominates its outputscale (a linear mean that explains the expert
+    well) never goes below the predictive threshold once ``noise / (outputscale + noise) >
+    alpha**2``: the paper's rule then queries on every step.
+
+    The prior stds are read from the data (``"prior_std"`` = sqrt(outputscale + noise) and
+    ``"latent_prior_std"`` = sqrt(outputscale), written by
+    :class:`~torchrl_devdagger.modules.GPPolicy` beside its outputs), so the threshold is
+    recomputed after every refit and travels with the novice to any worker. With several action
+    dims, any dim over its threshold queries. A step whose std entry is missing (no novice ran)
+    queries.
+
+    Args:
+        alpha (float): threshold multiplier, > 0 (the paper's is 0.7).
+        std (str): ``"predictive"`` or ``"latent"``.
+        prior (str, optional): ``"total"`` or ``"latent"``; defaults to ``"total"`` for the
+            predictive std and ``"latent"`` for the latent std.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> gate = UncertaintyGate(alpha=0.7)
+        >>> td = TensorDict(scale=torch.tensor([[0.1], [0.9]]), prior_std=torch.ones(2, 1), batch_size=[2])
+        >>> gate.decide(td).query
+        tensor([False,  True])
+    """
+
+    def __init__(self, alpha: float = 0.7, std: str = "predictive", prior: str | None = None):
+        self.alpha = check_positive("gate.alpha", alpha)
+        self.std = check_choice("gate.std", std, ("predictive", "latent"))
+        if prior is None:
+            prior = "total" if self.std == "predictive" else "latent"
+        self.prior = check_choice("gate.prior", prior, ("total", "latent"))
+        self.std_key: NestedKey = "scale" if self.std == "predictive" else "latent_scale"
+        self.prior_key: NestedKey = "prior_std" if self.prior == "total" else "latent_prior_std"
+
+    def decide(self, tensordict: TensorDictBase) -> GateDecision:
+        std = tensordict.get(self.std_key, None)
+        prior = tensordict.get(self.prior_key, None)
+        if std is None or prior is None:
+            query = self._constant(tensordict, True)
+            return GateDecision(query, query, self._no_threshold(tensordict))
+        threshold = self.alpha * prior
+        query = (std > threshold).any(-1)
+        # Reported per env: the threshold of the first action dim.
+        return GateDecision(query, query, threshold[..., 0])
+
+
+class WarmupGate(Gate):
+    """The expert drives and labels the first ``steps`` collection steps, then ``gate`` decides.
+
+    A warm-up gives the novice a few labels along one expert trajectory before its own rule takes
+    over (with a linear-mean GP, it pins the mean's weights down, which a gate on the GP's std
+    cannot see: the mean's weights carry no uncertainty). Its labels are flagged as forced
+    (``"expert_forced"``) and counted apart. Steps are counted per call, whatever the number
+    of envs.
+
+    Args:
+        gate (Gate): the rule after the warm-up.
+        steps (int): forced steps, >= 0.
+    """
+
+    def __init__(self, gate: Gate, steps: int):
+        if not isinstance(gate, Gate):
+            raise TypeError(f"WarmupGate wraps a Gate, got {type(gate).__name__}.")
+        self.gate = gate
+        self.steps = check_int("gate.warmup_steps", steps, minimum=0)
+        self.step = 0
+        self.decides_takeover = gate.decides_takeover
+
+    def decide(self, tensordict: TensorDictBase) -> GateDecision:
+        warm = self.step < self.steps
+        self.step += 1
+        decision = self.gate.decide(tensordict)
+        if not warm:
+            return decision
+        forced = ~decision.query
+        query = self._constant(tensordict, True)
+        return GateDecision(query, query, decision.threshold, forced)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"step": self.step, "gate": self.gate.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.step = int(state["step"])
+        self.gate.load_state_dict(state["gate"])
+
+
+class AlwaysQuery(Gate):
+    """The expert labels every step and acts: expert demonstrations, for behaviour cloning."""
+
+    def decide(self, tensordict: TensorDictBase) -> GateDecision:
+        query = self._constant(tensordict, True)
+        return GateDecision(query, query, self._no_threshold(tensordict))
+
+
+class NeverQuery(Gate):
+    """The novice alone: no labels, no takeover."""
+
+    def decide(self, tensordict: TensorDictBase) -> GateDecision:
+        query = self._constant(tensordict, False)
+        return GateDecision(query, query, self._no_threshold(tensordict))
+
+
+class BetaMixtureGate(_RandomGate):
+    """Vanilla DAgger: the expert labels every visited state and acts with probability ``gamma**i``.
+
+    ``i`` counts collection steps (one per call, whatever the number of envs). ``beta_0 = 1``: the
+    first steps are the expert's, then the novice takes over more and more.
+
+    Args:
+        gamma (float): decay in ``(0, 1]`` (the paper's Table 1 uses 0.995 and 0.999).
+        seed (int, optional): seed of the gate's generator.
+    """
+
+    decides_takeover = True
+
+    def __init__(self, gamma: float = 0.995, seed: int | None = None):
+        super().__init__(seed)
+        self.gamma = check_probability("gate.gamma", gamma)
+        if self.gamma == 0:
+            raise ValueError("gate.gamma=0 is not allowed: it must be in (0, 1].")
+        self.step = 0
+
+    def decide(self, tensordict: TensorDictBase) -> GateDecision:
+        beta = self.gamma**self.step
+        self.step += 1
+        execute = self._uniform(tensordict) < beta
+        return GateDecision(self._constant(tensordict, True), execute, self._no_threshold(tensordict))
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "step": self.step}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.step = int(state["step"])
+
+
+class RandomGate(_RandomGate):
+    """Control: query (and let the expert act) at random with probability ``rate``.
+
+    Set ``rate`` to DevDAgger's measured query rate to ask whether uncertainty beats chance.
+    """
+
+    def __init__(self, rate: float, seed: int | None = None):
+        super().__init__(seed)
+        self.rate = check_probability("gate.rate", rate)
+
+    def decide(self, tensordict: TensorDictBase) -> GateDecision:
+        query = self._uniform(tensordict) < self.rate
+        return GateDecision(query, query, self._no_threshold(tensordict))
+
+
+GATES = {
+    "uncertainty": UncertaintyGate,
+    "always": AlwaysQuery,
+    "never": NeverQuery,
+    "beta_mixture": BetaMixtureGate,
+    "random": RandomGate,
+}
+
+
+def make_gate(name: str, **kwargs: Any) -> Gate:
+    """Builds a gate by name: ``uncertainty``, ``always``, ``never``, ``beta_mixture``, ``random``."""
+    cls = GATES[check_choice("gate.name", name, GATES)]
+    try:
+        return cls(**kwargs)
+    except TypeError as err:
+        raise ValueError(f"gate.name={name!r} does not take these options {sorted(kwargs)}: {err}") from None

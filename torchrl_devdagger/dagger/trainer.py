@@ -1,0 +1,321 @@
+"""The DAgger trainer: TorchRL's collector loop, with a refit of the novice after every batch."""
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.collectors import Collector
+from torchrl.envs import EnvBase, TransformedEnv
+
+from torchrl_devdagger._validation import check_int
+from torchrl_devdagger.dagger.checkpoint import (
+    gym_env_state,
+    load_checkpoint,
+    save_checkpoint,
+    set_gym_env_state,
+)
+from torchrl_devdagger.dagger.dataset import LabelledReplayBuffer
+from torchrl_devdagger.dagger.learners import NoviceLearner
+from torchrl_devdagger.dagger.query_transform import ExpertQueryTransform
+
+__all__ = ["DAggerTrainer", "TrainResult", "find_query_transform"]
+
+_FORMAT = "torchrl-devdagger-checkpoint"
+
+
+def find_query_transform(env: EnvBase) -> ExpertQueryTransform:
+    """The :class:`ExpertQueryTransform` of a transformed env (raises if there is none)."""
+    if isinstance(env, TransformedEnv):
+        transforms = getattr(env.transform, "transforms", [env.transform])
+        for transform in transforms:
+            if isinstance(transform, ExpertQueryTransform):
+                return transform
+    raise ValueError(
+        "The env has no ExpertQueryTransform: append one with "
+        "env.append_transform(ExpertQueryTransform(expert, gate)) before training."
+    )
+
+
+@dataclass
+class TrainResult:
+    """What a training run produced (also in the checkpoint and the logs)."""
+
+    frames: int = 0
+    expert_labels: int = 0
+    forced_labels: int = 0
+    self_labels: int = 0
+    expert_steps: int = 0
+    context_switches: int = 0
+    refits: int = 0
+    failed_fits: int = 0
+    refit_seconds: float = 0.0
+    wall_seconds: float = 0.0
+    episode_lengths: list[int] = field(default_factory=list)
+    thresholds: list[float] = field(default_factory=list)
+    query_rates: list[float] = field(default_factory=list)
+    labels_per_batch: list[int] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+class DAggerTrainer:
+    """Runs a DAgger variant inside a TorchRL :class:`~torchrl.collectors.Collector`.
+
+    The env carries an :class:`ExpertQueryTransform` (expert + gate). The collector runs the
+    novice's policy; after each batch the trainer stores the labelled rows in the
+    :class:`LabelledReplayBuffer`, and every ``refit_every`` collection steps (if labels came in)
+    refits the novice on the whole dataset (the threshold follows, see
+    :class:`UncertaintyGate`), logs, and writes a checkpoint. The collector's batches are
+    ``gcd(refit_every, total_frames)`` steps, so that exactly ``total_frames`` are collected.
+    Between refits, each label also reaches the novice at once through
+    :meth:`NoviceLearner.condition` (a GP conditions on it; an MLP ignores it).
+
+    Checkpoints (``run_dir/checkpoint/``, written atomically after every refit and at the end, the
+    previous one kept) hold the novice, the dataset (with the replay buffer's own ``dumps``), gate, expert and
+    RNG states, the logger step, and the env's runtime state, so ``resume=True`` continues a killed
+    run exactly: same labels, same dataset, same results as an uninterrupted run with that seed.
+
+    Args:
+        env (EnvBase): a single env with an :class:`ExpertQueryTransform`.
+        learner (NoviceLearner): the novice and how to refit it.
+        dataset (LabelledReplayBuffer): the aggregated dataset.
+        total_frames (int): collection steps.
+        refit_every (int): collection steps between refits (the collector's ``frames_per_batch``).
+        input_key (NestedKey): the dataset entry the novice learns from.
+        logger: a TorchRL logger, or ``None``.
+        run_dir (str or Path, optional): where checkpoints go; ``None`` writes none.
+        progress (bool): show a tqdm progress bar.
+        resume (bool): continue from the checkpoint in ``run_dir``.
+    """
+
+    def __init__(
+        self,
+        env: EnvBase,
+        learner: NoviceLearner,
+        dataset: LabelledReplayBuffer,
+        *,
+        total_frames: int,
+        refit_every: int = 30,
+        input_key: NestedKey = "observation",
+        logger=None,
+        run_dir: str | Path | None = None,
+        progress: bool = True,
+        resume: bool = False,
+    ):
+        self.env = env
+        self.learner = learner
+        self.dataset = dataset
+        self.total_frames = check_int("total_frames", total_frames, minimum=1)
+        self.refit_every = check_int("refit_every", refit_every, minimum=1)
+        self.input_key = input_key
+        self.logger = logger
+        self.run_dir = Path(run_dir) if run_dir is not None else None
+        self.progress = bool(progress)
+        self.query = find_query_transform(env)
+        self.query.on_label = self._on_label
+        self.result = TrainResult()
+        self._previous_executed: torch.Tensor | None = None
+        self._labels_since_refit = 0
+        self._resume_state: dict[str, Any] | None = None
+        if resume:
+            if self.run_dir is None:
+                raise ValueError("resume=True needs run_dir, the folder of the run to continue.")
+            self._resume_state, _ = load_checkpoint(self.run_dir)
+
+    # ---------------------------------------------------------------- collection
+    def _on_label(self, states: TensorDictBase, labels: torch.Tensor) -> None:
+        self.learner.condition(states.get(self.input_key), labels)
+
+    def _make_collector(self, frames: int) -> Collector:
+        # Batches of gcd(refit_every, total_frames) steps: exactly total_frames are collected
+        # (1000 with refits every 30 gives batches of 10) and refits fall every refit_every steps.
+        return Collector(
+            self.env,
+            self.learner.policy,
+            frames_per_batch=math.gcd(self.refit_every, self.total_frames),
+            total_frames=frames,
+            trust_policy=True,
+            auto_register_policy_transforms=False,
+        )
+
+    def train(self) -> TrainResult:
+        """Collects ``total_frames`` steps, refitting after each batch; returns the run's figures."""
+        start = time.perf_counter()
+        if self._resume_state is not None:
+            self._restore(self._resume_state)
+        remaining = self.total_frames - self.result.frames
+        if remaining <= 0:
+            return self.result
+        collector = self._make_collector(remaining)
+        if self._resume_state is not None:
+            self._restore_runtime(collector, self._resume_state)
+            self._resume_state = None
+        bar = self._progress_bar()
+        try:
+            for data in collector:
+                refitted = self._process_batch(data)
+                self.result.wall_seconds += time.perf_counter() - start
+                start = time.perf_counter()
+                finished = self.result.frames >= self.total_frames
+                # Batches without labels change nothing a resume could lose: a resume from the
+                # last refit replays them exactly.
+                if self.run_dir is not None and (refitted or finished):
+                    self.save(collector)
+                if bar is not None:
+                    bar.update(data.numel())
+                    bar.set_postfix(self._postfix(), refresh=False)
+        finally:
+            if bar is not None:
+                bar.close()
+            collector.shutdown()
+        return self.result
+
+    def _progress_bar(self):
+        if not self.progress:
+            return None
+        from tqdm.auto import tqdm
+
+        return tqdm(total=self.total_frames, initial=self.result.frames, desc="collection steps", unit="step")
+
+    def _postfix(self) -> dict[str, Any]:
+        recent = self.result.episode_lengths[-5:]
+        return {
+            "labels": self.result.expert_labels,
+            "dataset": len(self.dataset),
+            "episode": f"{sum(recent) / len(recent):.0f}" if recent else "-",
+        }
+
+    def _process_batch(self, data: TensorDictBase) -> bool:
+        """Stores the batch's labels, refits if there are new ones (returns whether it did), logs."""
+        data = data.reshape(-1)
+        n = data.shape[0]
+        data.set("collection_step", torch.arange(self.result.frames, self.result.frames + n))
+        rows = self.dataset.extend_labelled(data)
+        self.result.frames += n
+        queried = data.get(("next", "expert_queried")).reshape(-1)
+        executed = data.get(("next", "expert_executed")).reshape(-1)
+        self.result.expert_labels += int(queried.sum())
+        self.result.forced_labels += int(data.get(("next", "expert_forced")).sum())
+        self.result.self_labels += int(rows["self_labelled"].sum()) if len(rows) else 0
+        self.result.expert_steps += int(executed.sum())
+        self.result.context_switches += self._count_switches(data, executed)
+        self.result.labels_per_batch.append(int(queried.sum()))
+        self.result.query_rates.append(float(queried.float().mean()))
+        done = data.get(("next", "done")).reshape(-1)
+        lengths = data.get(("next", "step_count")).reshape(-1)[done].tolist() if done.any() else []
+        self.result.episode_lengths.extend(int(x) for x in lengths)
+
+        self._labels_since_refit += len(rows)
+        fit_info: dict[str, Any] = {}
+        refit_due = self.result.frames % self.refit_every == 0 or self.result.frames >= self.total_frames
+        if refit_due and self._labels_since_refit > 0:
+            self._labels_since_refit = 0
+            inputs, labels = self.dataset.inputs_and_labels(self.input_key)
+            fit_info = self.learner.refit(inputs, labels)
+            self.result.refits += 1
+            self.result.refit_seconds += fit_info.get("fit_seconds", 0.0)
+            self.result.failed_fits += int(not fit_info.get("fit_ok", 1.0))
+        thresholds = data.get(("next", "query_threshold")).reshape(-1)
+        finite = thresholds[torch.isfinite(thresholds)]
+        threshold = float(finite[-1]) if finite.numel() else math.nan
+        self.result.thresholds.append(threshold)
+        self._log(data, queried, threshold, lengths, fit_info)
+        return bool(fit_info)
+
+    def _count_switches(self, data: TensorDictBase, executed: torch.Tensor) -> int:
+        """Expert <-> novice hand-overs within episodes, across batch boundaries too."""
+        previous = self._previous_executed
+        first_of_episode = data.get("step_count").reshape(-1) == 0
+        shifted = torch.cat([executed[:1] if previous is None else previous.reshape(1), executed[:-1]])
+        switches = (executed != shifted) & ~first_of_episode
+        self._previous_executed = executed[-1:].clone()
+        return int(switches.sum())
+
+    def _log(self, data, queried, threshold, lengths, fit_info) -> None:
+        if self.logger is None:
+            return
+        step = self.result.frames
+        scalars = {
+            "collection/expert_labels": self.result.expert_labels,
+            "collection/dataset_size": len(self.dataset),
+            "collection/query_rate": float(queried.float().mean()),
+            "collection/context_switches": self.result.context_switches,
+            "gate/threshold": threshold,
+        }
+        if lengths:
+            scalars["collection/episode_length"] = sum(lengths) / len(lengths)
+        if "scale" in data.keys():
+            scalars["novice/mean_scale"] = float(data["scale"].float().mean())
+        for key, value in fit_info.items():
+            scalars[f"train/{key}"] = float(value)
+        for name, value in scalars.items():
+            if value is not None and not (isinstance(value, float) and math.isnan(value)):
+                self.logger.log_scalar(name, value, step=step)
+
+    # ---------------------------------------------------------------- checkpoints
+    def _controller_state(self) -> dict[str, Any] | None:
+        getter = getattr(self.query.expert, "state_dict_controller", None)
+        return getter() if getter is not None else None
+
+    def save(self, collector: Collector | None = None) -> None:
+        """Writes the checkpoint of the run so far to ``run_dir/checkpoint/``."""
+        state = {
+            "format": _FORMAT,
+            "result": self.result.to_dict(),
+            "learner": self.learner.state_dict(),
+            "gate": self.query.gate.state_dict(),
+            "expert": self._controller_state(),
+            "torch_rng": torch.get_rng_state(),
+            "previous_executed": self._previous_executed,
+            "labels_since_refit": self._labels_since_refit,
+            "logger": self.logger.state_dict() if hasattr(self.logger, "state_dict") else None,
+        }
+        if collector is not None:
+            carrier = collector._carrier.exclude("collector")
+            state["env"] = {
+                "gym": gym_env_state(self.env),
+                "transforms": self.env.transform.state_dict(),
+                "carrier": carrier.to_dict(),
+            }
+        save_checkpoint(self.run_dir, state, extra_dirs={"dataset": self._dump_dataset})
+
+    def _dump_dataset(self, path: Path) -> None:
+        path.mkdir(parents=True, exist_ok=True)
+        if len(self.dataset) > 0:
+            self.dataset.dumps(path)
+
+    def _restore(self, state: dict[str, Any]) -> None:
+        self.result = TrainResult(**state["result"])
+        self.learner.load_state_dict(state["learner"])
+        self.query.gate.load_state_dict(state["gate"])
+        if state["expert"] is not None:
+            self.query.expert.load_controller_state(state["expert"])
+        self._previous_executed = state["previous_executed"]
+        self._labels_since_refit = int(state["labels_since_refit"])
+        dataset_dir = self.run_dir / "checkpoint" / "dataset"
+        if self.result.expert_labels + self.result.self_labels > 0:
+            self.dataset.loads(dataset_dir)
+        if len(self.dataset) != self.result.expert_labels + self.result.self_labels:
+            warnings.warn(
+                f"The resumed dataset has {len(self.dataset)} rows for {self.result.expert_labels} expert labels.",
+                stacklevel=2,
+            )
+
+    def _restore_runtime(self, collector: Collector, state: dict[str, Any]) -> None:
+        env_state = state.get("env")
+        if env_state is None:
+            warnings.warn("The checkpoint has no env state: the resumed run starts a new episode.", stacklevel=2)
+        else:
+            set_gym_env_state(self.env, env_state["gym"])
+            self.env.transform.load_state_dict(env_state["transforms"])
+            carrier = TensorDict(env_state["carrier"], batch_size=collector._carrier.batch_size)
+            collector._carrier.update(carrier)
+        torch.set_rng_state(state["torch_rng"])

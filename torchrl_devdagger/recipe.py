@@ -1,0 +1,175 @@
+"""One DAgger-family run from a recipe config: make env, novice, collector; train; evaluate; write.
+
+``recipes/bc``, ``recipes/dagger`` and ``recipes/devdagger`` are this function under three
+configs (their gate and budget differ, nothing else), so it is written once, here, and reads
+top to bottom.
+"""
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from torchrl_devdagger.dagger import DAggerTrainer, GPLearner
+from torchrl_devdagger.evaluation import EvalStats, evaluate_policy
+from torchrl_devdagger.factories import (
+    check_config,
+    make_dataset,
+    make_eval_env_fn,
+    make_expert_from_config,
+    make_gate_from_config,
+    make_learner,
+    make_protocol,
+    make_training_env,
+)
+
+__all__ = ["run_recipe", "eval_seeds", "make_logger", "format_table", "hydra_entry_point"]
+
+# Evaluation seeds live far from training seeds (a training run of seed s uses env seed s).
+EVAL_SEED_OFFSET = 1_000_000
+
+
+def eval_seeds(seed: int, episodes: int) -> list[int]:
+    """The evaluation seeds of training seed ``seed``: disjoint from every training seed."""
+    return [EVAL_SEED_OFFSET + 1000 * int(seed) + i for i in range(int(episodes))]
+
+
+def make_logger(cfg: Mapping[str, Any] | None, run_dir: Path, state: Mapping[str, Any] | None = None):
+    """A TorchRL logger writing under ``run_dir/logs`` (``backend``: csv, tensorboard, wandb or none)."""
+    from torchrl.record.loggers import get_logger
+
+    from torchrl_devdagger._validation import check_choice
+
+    backend = check_choice("logger.backend", (cfg or {}).get("backend", "csv"), ("csv", "tensorboard", "wandb", "none"))
+    if backend == "none":
+        return None
+    name = (cfg or {}).get("exp_name", "devdagger")
+    return get_logger(backend, logger_name=str(run_dir / "logs"), experiment_name=name, state_dict=state)
+
+
+def format_table(results: Mapping[str, Any]) -> str:
+    """The run's evaluation table as aligned text."""
+    rows = [("policy", "balanced duration", "95% CI", "episodes", "expert labels")]
+    for name in ("novice", "expert", "random"):
+        stats = results[name]
+        labels = str(results["expert_labels"]) if name == "novice" else "-"
+        rows.append(
+            (name, f"{stats['mean_balanced_duration']:.1f}", f"+-{stats['ci95']:.1f}", str(len(stats["episode_lengths"])), labels)
+        )
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(row, widths)) for row in rows)
+
+
+def run_recipe(cfg: Mapping[str, Any], run_dir: str | Path, *, resume: bool = False) -> dict[str, Any]:
+    """Trains a novice as ``cfg`` says, evaluates it beside the expert and a random policy, writes results.
+
+    Writes ``results.json``, ``novice.pt`` (``GPPolicy.load`` reads it back; for an MLP novice a
+    state dict), the logs and the checkpoints to ``run_dir``, and returns the results.
+    """
+    check_config(cfg)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    seed = int(cfg.get("seed", 0))
+    torch.manual_seed(seed)
+    protocol = make_protocol(cfg["protocol"])
+    collector_cfg = cfg.get("collector", {}) or {}
+    total_frames = int(collector_cfg.get("total_frames") or protocol.train_frames)
+    refit_every = int(collector_cfg.get("refit_every") or 30)
+
+    # make env, expert, gate, novice, dataset, logger
+    expert = make_expert_from_config(cfg.get("expert"))
+    gate = make_gate_from_config(cfg.get("gate", {}), seed=seed)
+    env = make_training_env(
+        cfg.get("env"), protocol, expert, gate, seed=seed,
+        execute_expert=bool(collector_cfg.get("execute_expert", True)),
+    )
+    learner = make_learner(cfg.get("novice", {}))
+    dataset = make_dataset(cfg.get("dataset"))
+    logger = make_logger(cfg.get("logger"), run_dir)
+
+    # collect and refit inside TorchRL's collector
+    trainer = DAggerTrainer(
+        env, learner, dataset,
+        total_frames=total_frames, refit_every=refit_every,
+        logger=logger, run_dir=run_dir, progress=bool(cfg.get("progress", True)), resume=resume,
+    )
+    start = time.perf_counter()
+    train = trainer.train()
+    train_seconds = time.perf_counter() - start
+
+    # evaluate novice, expert and random policy on the same, disjoint seeds
+    make_eval_env = make_eval_env_fn(cfg.get("env"), protocol)
+    seeds = eval_seeds(seed, protocol.eval_episodes)
+    stats: dict[str, EvalStats] = {
+        "novice": evaluate_policy(learner.policy, make_eval_env, seeds, protocol.max_steps),
+    }
+    eval_expert = make_expert_from_config(cfg.get("expert"))
+    stats["expert"] = evaluate_policy(eval_expert, make_eval_env, seeds, protocol.max_steps, reset_policy=eval_expert.reset)
+    stats["random"] = evaluate_policy(None, make_eval_env, seeds, protocol.max_steps)
+
+    results = {
+        "protocol": protocol.name,
+        "seed": seed,
+        "expert_labels": train.expert_labels,
+        "forced_labels": train.forced_labels,
+        "self_labels": train.self_labels,
+        **{name: s.to_dict() for name, s in stats.items()},
+        "train": {
+            "frames": train.frames,
+            "expert_steps": train.expert_steps,
+            "context_switches": train.context_switches,
+            "refits": train.refits,
+            "failed_fits": train.failed_fits,
+            "refit_seconds": train.refit_seconds,
+            "wall_seconds": train_seconds,
+            "query_rate": train.expert_labels / max(train.frames, 1),
+            "episode_lengths": train.episode_lengths,
+            "thresholds": train.thresholds,
+            "labels_per_batch": train.labels_per_batch,
+        },
+        "eval_seeds": seeds,
+    }
+    if isinstance(learner, GPLearner):
+        learner.module.save(run_dir / "novice.pt")
+        results["novice_hyperparameters"] = {
+            "outputscale": learner.module.outputscale.tolist(),
+            "noise": learner.module.noise.tolist(),
+            "lengthscale": learner.module.lengthscale.reshape(-1).tolist(),
+            "prior_std": learner.module.prior_std.tolist(),
+        }
+    else:
+        torch.save(learner.module.state_dict(), run_dir / "novice.pt")
+    (run_dir / "results.json").write_text(json.dumps(results, indent=2))
+    if logger is not None:
+        for name, s in stats.items():
+            logger.log_scalar(f"eval/{name}_balanced_duration", s.mean_balanced_duration, step=train.frames)
+    env.close()
+    return results
+
+
+def hydra_entry_point(config_name: str, config_dir: str | Path) -> None:
+    """Runs the recipe ``config_name`` of ``config_dir`` as a hydra app (the recipes' ``__main__``).
+
+    ``resume=<run dir>`` continues that run in its own folder; otherwise the run goes to hydra's
+    run dir. Prints the evaluation table.
+    """
+    import hydra
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import DictConfig, OmegaConf
+
+    @hydra.main(config_path=str(Path(config_dir).resolve()), config_name=config_name, version_base=None)
+    def main(cfg: DictConfig) -> None:
+        resume = cfg.get("resume")
+        run_dir = resume or HydraConfig.get().runtime.output_dir
+        results = run_recipe(OmegaConf.to_container(cfg, resolve=True), run_dir, resume=bool(resume))
+        train = results["train"]
+        print(f"\n{config_name}, {results['protocol']} protocol, seed {results['seed']}: "
+              f"{train['frames']} collection steps in {train['wall_seconds']:.1f} s")
+        print(format_table(results))
+        print(f"run folder: {run_dir}")
+
+    main()
