@@ -28,7 +28,9 @@ from torchrl_devdagger.modules import FeatureScaling, GPPolicy
 __all__ = [
     "FEATURES",
     "check_config",
+    "make_expert_from_config",
     "make_feature",
+    "make_gate_from_config",
     "make_learner",
     "make_protocol",
     "make_training_env",
