@@ -17,7 +17,9 @@ from torchrl_devdagger.dagger import (
     LabelledReplayBuffer,
     MLPLearner,
     NoviceLearner,
+    TRAIN_FEATURE_SCHEDULES,
     WarmupGate,
+    flip_width,
     make_gate,
 )
 from torchrl_devdagger.envs import ENV_NAMES, make_env
@@ -36,6 +38,10 @@ __all__ = [
     "make_training_env",
     "make_eval_env_fn",
     "make_dataset",
+    "make_encoder",
+    "env_options",
+    "collection_budget",
+    "novice_input_key",
 ]
 
 # Named feature steps of the cart-pole state [x, x_dot, theta, theta_dot].
@@ -63,7 +69,34 @@ def make_protocol(cfg: Mapping[str, Any]) -> Protocol:
         eval_episodes=check_int("protocol.eval_episodes", _get(cfg, "eval_episodes"), minimum=1),
         train_frames=check_int("protocol.train_frames", _get(cfg, "train_frames"), minimum=1),
         bc_demo_steps=check_int("protocol.bc_demo_steps", _get(cfg, "bc_demo_steps"), minimum=1),
+        visual_bc_demo_steps=check_int("protocol.visual_bc_demo_steps", _get(cfg, "visual_bc_demo_steps", 1000), minimum=1),
     )
+
+
+BUDGET_NAMES = ("bc_demo",)
+
+
+def collection_budget(cfg: Mapping[str, Any], protocol: Protocol) -> tuple[int, int]:
+    """``(total_frames, refit_every)`` of a run from its ``collector`` group.
+
+    ``total_frames: null`` is the protocol's ``train_frames``; ``bc_demo`` (for either field) is
+    the protocol's demonstration budget, ``bc_demo_steps`` for a state novice and
+    ``visual_bc_demo_steps`` for a visual one.
+    """
+    collector = cfg.get("collector", {}) or {}
+    demo = protocol.visual_bc_demo_steps if env_options(cfg.get("env"))["from_pixels"] else protocol.bc_demo_steps
+
+    def resolve(field: str, default: int) -> int:
+        value = collector.get(field)
+        if value is None:
+            return default
+        if isinstance(value, str):
+            check_choice(f"collector.{field}", value, BUDGET_NAMES)
+            return demo
+        return check_int(f"collector.{field}", value, minimum=1)
+
+    total = resolve("total_frames", protocol.train_frames)
+    return total, resolve("refit_every", 30)
 
 
 def make_feature(name: str) -> FeatureScaling:
@@ -72,31 +105,40 @@ def make_feature(name: str) -> FeatureScaling:
     return FeatureScaling(indices, scales)
 
 
-def make_learner(cfg: Mapping[str, Any], *, discrete: bool = True, device=None) -> NoviceLearner:
-    """The novice from the ``novice`` config group: ``kind: gp`` or ``kind: mlp``."""
-    kind = check_choice("novice.kind", _get(cfg, "kind", "gp"), ("gp", "mlp"))
-    feature = make_feature(_get(cfg, "features", "paper"))
-    mapping = "discrete" if discrete else "identity"
-    if kind == "mlp":
-        return MLPLearner(
-            feature.out_features,
-            1,
-            feature=feature,
-            num_cells=list(_get(cfg, "num_cells", [64, 64])),
-            epochs=_get(cfg, "epochs", 300),
-            lr=_get(cfg, "lr", 3e-3),
-            action_mapping=mapping,
-        )
+def novice_input_key(env_cfg: Mapping[str, Any] | None) -> str:
+    """The entry the novice reads: ``"pixels"`` for a visual run, ``"observation"`` (the state) otherwise."""
+    return "pixels" if env_options(env_cfg)["from_pixels"] else "observation"
+
+
+ENCODER_FIT_OPTIONS = ("feature_lr", "gp_lr", "weight_decay", "max_iterations", "patience", "min_delta", "state_weight", "ssl_weight")
+
+
+def make_encoder(cfg: Mapping[str, Any] | None, *, in_channels: int, frame_size: int):
+    """The CNN encoder of a visual novice from the ``encoder`` config group."""
+    from torchrl_devdagger.modules.encoders import PixelEncoder
+
+    cfg = cfg or {}
+    state_weight = float(_get(cfg, "state_weight", 0.0))
+    if state_weight < 0:
+        raise ValueError(f"encoder.state_weight={state_weight!r}: must be >= 0 (0 switches the auxiliary state head off).")
+    return PixelEncoder(
+        check_int("encoder.latent_dim", _get(cfg, "latent_dim", 4), minimum=1),
+        in_channels=in_channels,
+        image_size=frame_size,
+        blocks=check_int("encoder.blocks", _get(cfg, "blocks", 4), minimum=1),
+        channels=check_int("encoder.channels", _get(cfg, "channels", 6), minimum=1),
+        architecture=check_choice("encoder.architecture", _get(cfg, "architecture", "plain"), ("plain", "spectral_residual")),
+        state_head_dim=len(FEATURES["paper"][0]) if state_weight > 0 else 0,
+    )
+
+
+def _gp_options(cfg: Mapping[str, Any]) -> dict[str, Any]:
     lengthscale_bounds = list(_get(cfg, "lengthscale_bounds", [1e-3, None]))
     if len(lengthscale_bounds) != 2:
         raise ValueError(f"novice.lengthscale_bounds={lengthscale_bounds!r}: pass [lower, upper] (upper may be null).")
     target_scale = _get(cfg, "target_scale")
-    gp = GPPolicy(
-        feature.out_features,
-        1,
-        feature=feature,
-        obs_shape=(4,),
-        action_mapping=mapping,
+    prior = _get(cfg, "lengthscale_prior", "default")
+    return dict(
         mean=check_choice("novice.mean", _get(cfg, "mean", "constant"), ("constant", "linear")),
         mean_bias=bool(_get(cfg, "mean_bias", True)),
         input_normalization=check_choice(
@@ -110,15 +152,88 @@ def make_learner(cfg: Mapping[str, Any], *, discrete: bool = True, device=None) 
             None if lengthscale_bounds[1] is None
             else check_positive("novice.lengthscale_bounds[1]", lengthscale_bounds[1])
         ),
-        lengthscale_prior=_get(cfg, "lengthscale_prior", "default") if _get(cfg, "lengthscale_prior", "default") != "none" else None,
+        lengthscale_prior=prior if prior != "none" else None,
         capacity=check_int("novice.capacity", _get(cfg, "capacity", 5000), minimum=1),
         fit_iterations=check_int("novice.fit_iterations", _get(cfg, "fit_iterations", 100), minimum=1),
         warm_fit_iterations=check_int("novice.warm_fit_iterations", _get(cfg, "warm_fit_iterations", 5), minimum=1),
         noise_lower_bound=check_positive("novice.noise_lower_bound", _get(cfg, "noise_lower_bound", 1e-4)),
-        device=device,
     )
+
+
+def make_learner(
+    cfg: Mapping[str, Any],
+    *,
+    discrete: bool = True,
+    device=None,
+    env_cfg: Mapping[str, Any] | None = None,
+    encoder_cfg: Mapping[str, Any] | None = None,
+) -> NoviceLearner:
+    """The novice from the ``novice`` config group: ``kind: gp`` or ``kind: mlp``.
+
+    With ``env.from_pixels=true`` (``env_cfg``) the novice reads ``"pixels"``: the GP's feature
+    step is the CNN encoder of the ``encoder`` group (trained with the GP, deep kernel learning),
+    the options under ``novice.pixels`` override the state-based ones, the mirror is a left-right
+    flip of the frames, and ``encoder.state_weight > 0`` adds the auxiliary state head.
+    """
+    cfg = dict(cfg or {})
+    kind = check_choice("novice.kind", _get(cfg, "kind", "gp"), ("gp", "mlp"))
+    mapping = "discrete" if discrete else "identity"
+    env = env_options(env_cfg)
+    pixels = env["from_pixels"]
+    if pixels:
+        overrides = cfg.pop("pixels", None) or {}
+        cfg.update(overrides)
+        frame_size, frames = env["frame_size"], env["frames"]
+        obs_shape = (3 * frames, frame_size, frame_size)
+        feature = make_encoder(encoder_cfg, in_channels=3 * frames, frame_size=frame_size)
+        input_dim = feature.latent_dim
+    else:
+        cfg.pop("pixels", None)
+        feature = make_feature(_get(cfg, "features", "paper"))
+        obs_shape, input_dim = (4,), feature.out_features
+    in_key = "pixels" if pixels else "observation"
+    if kind == "mlp":
+        return MLPLearner(
+            input_dim,
+            1,
+            feature=feature,
+            num_cells=list(_get(cfg, "num_cells", [64, 64])),
+            epochs=_get(cfg, "epochs", 300),
+            lr=_get(cfg, "lr", 3e-3),
+            action_mapping=mapping,
+            in_key=in_key,
+        )
+    gp = GPPolicy(
+        input_dim,
+        1,
+        in_keys=[in_key],
+        feature=feature,
+        obs_shape=obs_shape,
+        action_mapping=mapping,
+        device=device,
+        **_gp_options(cfg),
+    )
+    learner_options: dict[str, Any] = {}
+    if pixels:
+        encoder_cfg = encoder_cfg or {}
+        fit_options = {k: encoder_cfg[k] for k in ENCODER_FIT_OPTIONS if encoder_cfg.get(k) is not None}
+        state_weight = float(fit_options.pop("state_weight", 0.0))
+        if state_weight > 0:
+            fit_options["state_weight"] = state_weight
+            learner_options.update(aux_key="observation", aux_transform=make_feature("paper"))
+        if not float(fit_options.get("ssl_weight", 0.0)) > 0:
+            fit_options.pop("ssl_weight", None)
+        learner_options.update(
+            mirror_inputs=flip_width,
+            train_feature=_get(encoder_cfg, "train_feature", "growth"),
+            feature_growth=float(_get(encoder_cfg, "feature_growth", 1.5)),
+            feature_fit_options=fit_options,
+        )
     return GPLearner(
-        gp, condition_online=bool(_get(cfg, "condition_online", True)), mirror=bool(_get(cfg, "mirror", False))
+        gp,
+        condition_online=bool(_get(cfg, "condition_online", True)),
+        mirror=bool(_get(cfg, "mirror", False)),
+        **learner_options,
     )
 
 
@@ -139,6 +254,30 @@ def make_expert_from_config(cfg: Mapping[str, Any] | None, *, discrete: bool = T
     return make_expert(name, action_type="discrete" if discrete else "continuous")
 
 
+ENV_OPTIONS = ("name", "from_pixels", "frame_size", "frames", "crop", "device")
+
+
+def env_options(env_cfg: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The ``env`` config group as :func:`~torchrl_devdagger.envs.make_env` options (name excluded).
+
+    Raises:
+        ValueError: for an unknown field of the group, listing the known ones.
+    """
+    cfg = dict(env_cfg or {})
+    unknown = sorted(set(cfg) - set(ENV_OPTIONS))
+    if unknown:
+        raise ValueError(f"env: unknown field(s) {unknown}; the env group takes {', '.join(ENV_OPTIONS)}.")
+    options: dict[str, Any] = {"from_pixels": bool(cfg.get("from_pixels") or False)}
+    if options["from_pixels"]:
+        options["frame_size"] = check_int("env.frame_size", _get(cfg, "frame_size", 64), minimum=8)
+        options["frames"] = check_int("env.frames", _get(cfg, "frames", 2), minimum=1)
+        crop = cfg.get("crop")
+        options["crop"] = tuple(crop) if isinstance(crop, (list, tuple)) else crop
+    if cfg.get("device") is not None:
+        options["device"] = cfg["device"]
+    return options
+
+
 def make_training_env(
     env_cfg: Mapping[str, Any] | None,
     protocol: Protocol,
@@ -150,7 +289,7 @@ def make_training_env(
 ):
     """The collection env: cart-pole at the protocol's cap (no evaluation noise) + the query transform."""
     name = check_choice("env.name", _get(env_cfg, "name", "CartPole-v1"), ENV_NAMES)
-    env = make_env(name, max_steps=protocol.max_steps, seed=seed, device=_get(env_cfg, "device"))
+    env = make_env(name, max_steps=protocol.max_steps, seed=seed, **env_options(env_cfg))
     env.append_transform(ExpertQueryTransform(expert, gate, execute_expert=execute_expert))
     return env
 
@@ -158,6 +297,7 @@ def make_training_env(
 def make_eval_env_fn(env_cfg: Mapping[str, Any] | None, protocol: Protocol):
     """``seed -> env`` for evaluation: the protocol's cap and evaluation noise."""
     name = check_choice("env.name", _get(env_cfg, "name", "CartPole-v1"), ENV_NAMES)
+    options = env_options(env_cfg)
 
     def make(seed: int):
         return make_env(
@@ -165,25 +305,32 @@ def make_eval_env_fn(env_cfg: Mapping[str, Any] | None, protocol: Protocol):
             max_steps=protocol.max_steps,
             random_action_prob=protocol.eval_random_action_prob,
             seed=seed,
+            **options,
         )
 
     return make
 
 
-def make_dataset(cfg: Mapping[str, Any] | None) -> LabelledReplayBuffer:
-    """The aggregated dataset from the ``dataset`` config group."""
-    return LabelledReplayBuffer(
-        max_size=_get(cfg, "max_size", 5000), label_mode=_get(cfg, "label_mode", "expert")
-    )
+def make_dataset(
+    cfg: Mapping[str, Any] | None, *, input_key: str = "observation", total_frames: int | None = None
+) -> LabelledReplayBuffer:
+    """The aggregated dataset from the ``dataset`` config group.
+
+    It stores the novice's input entry and, for a visual novice, the ground-truth state beside the
+    frames (for an auxiliary state loss and the calibration diagnostics; the novice never reads
+    it). ``dataset.max_size: null`` sizes the storage to ``total_frames`` (a run cannot take more
+    labels than it collects steps; frames are 96 kB a row, so the storage is not oversized).
+    """
+    keys = [input_key] if input_key == "observation" else [input_key, "observation"]
+    max_size = _get(cfg, "max_size")
+    if max_size is None:
+        max_size = total_frames if total_frames is not None else 5000
+    return LabelledReplayBuffer(max_size=max_size, input_keys=keys, label_mode=_get(cfg, "label_mode", "expert"))
 
 
 def check_config(cfg: Mapping[str, Any]) -> None:
     """Validates a recipe config before any work (each ``make_*`` re-checks its own group)."""
-    make_protocol(cfg["protocol"])
-    collector = cfg.get("collector", {})
-    check_int("collector.refit_every", _get(collector, "refit_every", 30), minimum=1)
-    if _get(collector, "total_frames") is not None:
-        check_int("collector.total_frames", collector["total_frames"], minimum=1)
+    collection_budget(cfg, make_protocol(cfg["protocol"]))
     gate = cfg.get("gate", {})
     check_choice("gate.name", _get(gate, "name", "uncertainty"), GATES)
     if _get(gate, "alpha") is not None:
@@ -193,4 +340,7 @@ def check_config(cfg: Mapping[str, Any]) -> None:
     novice = cfg.get("novice", {})
     check_choice("novice.kind", _get(novice, "kind", "gp"), ("gp", "mlp"))
     check_choice("novice.features", _get(novice, "features", "paper"), FEATURES)
+    if env_options(cfg.get("env"))["from_pixels"]:
+        encoder = cfg.get("encoder") or {}
+        check_choice("novice.train_feature", _get(encoder, "train_feature", "growth"), TRAIN_FEATURE_SCHEDULES)
     check_int("seed", cfg.get("seed", 0), minimum=0)

@@ -18,6 +18,9 @@ from torchrl_devdagger.dagger import DAggerTrainer, GPLearner
 from torchrl_devdagger.evaluation import EvalStats, evaluate_policy
 from torchrl_devdagger.factories import (
     check_config,
+    collection_budget,
+    env_options,
+    novice_input_key,
     make_dataset,
     make_eval_env_fn,
     make_expert_from_config,
@@ -27,7 +30,7 @@ from torchrl_devdagger.factories import (
     make_training_env,
 )
 
-__all__ = ["run_recipe", "eval_seeds", "make_logger", "format_table", "hydra_entry_point"]
+__all__ = ["run_recipe", "run_diagnostics", "eval_seeds", "make_logger", "format_table", "hydra_entry_point"]
 
 # Evaluation seeds live far from training seeds (a training run of seed s uses env seed s).
 EVAL_SEED_OFFSET = 1_000_000
@@ -64,6 +67,71 @@ def format_table(results: Mapping[str, Any]) -> str:
     return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(row, widths)) for row in rows)
 
 
+# Held-out states of the calibration diagnostics: seeds disjoint from training and evaluation.
+CALIBRATION_SEED_OFFSET = 2_000_000
+
+
+def run_diagnostics(cfg, protocol, learner, dataset, run_dir: Path, *, seed: int) -> dict[str, Any]:
+    """Calibration of the novice's std on held-out states (printed, returned for results.json), and figures.
+
+    The held-out states are ``diagnostics.episodes`` expert episodes in which a uniformly random
+    action replaces the expert's with probability ``diagnostics.random_action_prob`` (so they reach
+    states the training data does not cover), labelled by a PID that sees every step. With
+    ``diagnostics.figures=true`` the run folder also gets ``calibration.png``, ``latent_space.png``
+    (visual novices: the paper's Fig. 7) and ``uncertainty_map.png`` (state novices: Fig. 5).
+    """
+    from torchrl_devdagger.envs import make_env
+    from torchrl_devdagger.evaluation import (
+        calibration_report,
+        collect_heldout_states,
+        format_calibration,
+        plot_calibration,
+        plot_latent_space,
+        plot_uncertainty_map,
+    )
+
+    diag = cfg.get("diagnostics") or {}
+    episodes = int(diag.get("episodes", 10))
+    if episodes <= 0:
+        return {}
+    options = env_options(cfg.get("env"))
+    name = (cfg.get("env") or {}).get("name", "CartPole-v1")
+    input_key = novice_input_key(cfg.get("env"))
+    seeds = [CALIBRATION_SEED_OFFSET + 1000 * seed + i for i in range(episodes)]
+    heldout = collect_heldout_states(
+        lambda s: make_env(name, max_steps=protocol.max_steps, seed=s, **options),
+        seeds,
+        protocol.max_steps,
+        expert=make_expert_from_config(cfg.get("expert")),
+        behaviour_random_prob=float(diag.get("random_action_prob", 0.2)),
+    )
+    gp = learner.module
+    train_states = dataset[:].get("observation") if len(dataset) else None
+    train_labels = dataset[:].get("label") if len(dataset) else None
+    if train_states is not None and getattr(learner, "mirror", False):
+        # the GP holds the mirrored states too
+        train_states, train_labels = torch.cat([train_states, -train_states]), torch.cat([train_labels, -train_labels])
+    # Rank figures (Spearman, AUROC) for the std the gate reads; coverage for the predictive std
+    # (the latent std leaves the noise out, so it cannot cover the labels).
+    gate_std = "latent_scale" if (cfg.get("gate") or {}).get("std") == "latent" else "scale"
+    report = calibration_report(gp, heldout, train_states=train_states, input_key=input_key, std=gate_std)
+    if gate_std != "scale":
+        predictive = calibration_report(gp, heldout, train_states=train_states, input_key=input_key, std="scale")
+        report.update({k: predictive[k] for k in ("coverage_1sigma", "coverage_2sigma", "mean_std")})
+        report["coverage_std"] = "scale"
+    print("calibration:", format_calibration(report))
+    if diag.get("figures", False):
+        with torch.no_grad():
+            loc, scale, _ = gp.predict(heldout.get(input_key))
+        error = (loc - heldout.get("expert_action")).abs()
+        plot_calibration(scale.reshape(-1), error.reshape(-1), run_dir / "calibration.png")
+        if input_key == "pixels":
+            plot_latent_space(gp.transform_inputs(heldout.get("pixels")), heldout.get("observation"), run_dir / "latent_space.png")
+        elif train_states is not None:
+            plot_uncertainty_map(gp, run_dir / "uncertainty_map.png", train_states=train_states, train_labels=train_labels, std=gate_std)
+    return report
+
+
 def run_recipe(cfg: Mapping[str, Any], run_dir: str | Path, *, resume: bool = False) -> dict[str, Any]:
     """Trains a novice as ``cfg`` says, evaluates it beside the expert and a random policy, writes results.
 
@@ -77,8 +145,9 @@ def run_recipe(cfg: Mapping[str, Any], run_dir: str | Path, *, resume: bool = Fa
     torch.manual_seed(seed)
     protocol = make_protocol(cfg["protocol"])
     collector_cfg = cfg.get("collector", {}) or {}
-    total_frames = int(collector_cfg.get("total_frames") or protocol.train_frames)
-    refit_every = int(collector_cfg.get("refit_every") or 30)
+    total_frames, refit_every = collection_budget(cfg, protocol)
+    device = cfg.get("device") or "cpu"
+    input_key = novice_input_key(cfg.get("env"))
 
     # make env, expert, gate, novice, dataset, logger
     expert = make_expert_from_config(cfg.get("expert"))
@@ -87,15 +156,15 @@ def run_recipe(cfg: Mapping[str, Any], run_dir: str | Path, *, resume: bool = Fa
         cfg.get("env"), protocol, expert, gate, seed=seed,
         execute_expert=bool(collector_cfg.get("execute_expert", True)),
     )
-    learner = make_learner(cfg.get("novice", {}))
-    dataset = make_dataset(cfg.get("dataset"))
+    learner = make_learner(cfg.get("novice", {}), env_cfg=cfg.get("env"), encoder_cfg=cfg.get("encoder"), device=device)
+    dataset = make_dataset(cfg.get("dataset"), input_key=input_key, total_frames=total_frames)
     logger = make_logger(cfg.get("logger"), run_dir)
 
     # collect and refit inside TorchRL's collector
     trainer = DAggerTrainer(
         env, learner, dataset,
-        total_frames=total_frames, refit_every=refit_every,
-        logger=logger, run_dir=run_dir, progress=bool(cfg.get("progress", True)), resume=resume,
+        total_frames=total_frames, refit_every=refit_every, input_key=input_key,
+        policy_device=device if device != "cpu" else None, logger=logger, run_dir=run_dir, progress=bool(cfg.get("progress", True)), resume=resume,
     )
     start = time.perf_counter()
     train = trainer.train()
@@ -134,6 +203,7 @@ def run_recipe(cfg: Mapping[str, Any], run_dir: str | Path, *, resume: bool = Fa
         "eval_seeds": seeds,
     }
     if isinstance(learner, GPLearner):
+        results["calibration"] = run_diagnostics(cfg, protocol, learner, dataset, run_dir, seed=seed)
         learner.module.save(run_dir / "novice.pt")
         results["novice_hyperparameters"] = {
             "outputscale": learner.module.outputscale.tolist(),

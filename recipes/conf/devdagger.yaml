@@ -3,12 +3,18 @@ defaults:
   - protocol: standard
   - novice: gp
   - gate: uncertainty
+  - encoder: paper        # the visual novice's CNN (used with env.from_pixels=true)
   - logger: csv
   - _self_
 
 seed: 0
 env:
   name: CartPole-v1
+  from_pixels: false       # true: the novice sees two stacked 64x64 frames ("pixels"), not the state
+  frame_size: 64
+  frames: 2
+  crop: null               # null: the whole frame | cart: the band holding the cart and pole | [top, left, height, width]
+device: cpu                # cpu | cuda: where the novice (GP and encoder) lives
 expert:
   name: pid                # pid (the paper's) | pd | lqr
 collector:
@@ -16,8 +22,12 @@ collector:
   refit_every: 30
   execute_expert: true     # where queried, the expert's action is executed (the paper's choice)
 dataset:
-  max_size: 5000
+  max_size: null           # null: collector.total_frames rows (a run cannot take more labels)
   label_mode: expert       # expert | expert_and_novice (the authors' self-labelling, for faithfulness runs)
+diagnostics:
+  episodes: 10             # held-out episodes for the calibration figures in results.json (0: none)
+  random_action_prob: 0.2  # held-out behaviour: the expert, with this much uniform random action
+  figures: false           # true: calibration.png, latent_space.png (visual) / uncertainty_map.png (state)
 progress: true
 resume: null               # a run folder to continue after a kill
 

@@ -13,7 +13,15 @@ from torchrl_devdagger.dagger.gates import (
     WarmupGate,
     make_gate,
 )
-from torchrl_devdagger.dagger.learners import ActionFromLoc, GPLearner, MLPLearner, NoviceLearner
+from torchrl_devdagger.dagger.learners import (
+    TRAIN_FEATURE_SCHEDULES,
+    ActionFromLoc,
+    GPLearner,
+    MLPLearner,
+    NoviceLearner,
+    flip_width,
+    negate,
+)
 from torchrl_devdagger.dagger.query_transform import ExpertQueryTransform
 from torchrl_devdagger.dagger.trainer import DAggerTrainer, TrainResult, find_query_transform
 
@@ -34,11 +42,14 @@ __all__ = [
     "NeverQuery",
     "NoviceLearner",
     "RandomGate",
+    "TRAIN_FEATURE_SCHEDULES",
     "TrainResult",
     "UncertaintyGate",
     "WarmupGate",
     "find_query_transform",
+    "flip_width",
     "load_checkpoint",
     "make_gate",
+    "negate",
     "save_checkpoint",
 ]

@@ -14,7 +14,7 @@ from torchrl.objectives import BCLoss
 
 from torchrl_devdagger._validation import check_choice, check_int, check_positive
 
-__all__ = ["NoviceLearner", "GPLearner", "MLPLearner", "ActionFromLoc"]
+__all__ = ["NoviceLearner", "GPLearner", "MLPLearner", "ActionFromLoc", "negate", "flip_width", "TRAIN_FEATURE_SCHEDULES"]
 
 
 class NoviceLearner:
@@ -31,8 +31,12 @@ class NoviceLearner:
     def condition(self, inputs: torch.Tensor, labels: torch.Tensor) -> None:
         """Adds labels between refits, if the novice can use them at once (a GP can; an MLP can't)."""
 
-    def refit(self, inputs: torch.Tensor, labels: torch.Tensor) -> dict[str, Any]:
-        """Refits on the whole dataset; returns metrics (``fit_seconds``, ``fit_ok``, ...)."""
+    def refit(self, inputs: torch.Tensor, labels: torch.Tensor, rows: TensorDictBase | None = None) -> dict[str, Any]:
+        """Refits on the whole dataset; returns metrics (``fit_seconds``, ``fit_ok``, ...).
+
+        ``rows`` are the dataset's rows (all stored entries), for learners that use more than the
+        inputs (e.g. a ground-truth state for an auxiliary loss).
+        """
         raise NotImplementedError
 
     def state_dict(self) -> dict[str, Any]:
@@ -40,6 +44,23 @@ class NoviceLearner:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.module.load_state_dict(state["module"])
+
+
+def negate(x: torch.Tensor) -> torch.Tensor:
+    """The mirror image of a cart-pole state (or of its features): ``-x``."""
+    return -x
+
+
+def flip_width(x: torch.Tensor) -> torch.Tensor:
+    """The mirror image of rendered cart-pole frames ``[..., C, H, W]``: flipped left to right.
+
+    gymnasium draws the cart at ``300 + 125 x`` px with a symmetric pole, so the flipped frame of a
+    state is the frame of the negated state (to a fraction of a pixel after the resize).
+    """
+    return x.flip(-1)
+
+
+TRAIN_FEATURE_SCHEDULES = ("never", "always", "growth")
 
 
 class GPLearner(NoviceLearner):
@@ -54,33 +75,105 @@ class GPLearner(NoviceLearner):
     beside its outputs, so the data of each step carries the prior std that the uncertainty gate
     multiplies.
 
-    ``mirror=True`` also gives the GP the mirror image ``(-x, -y)`` of every label: the prior
-    knowledge that the expert is odd in the state (cart-pole's dynamics and the PID are: pushing
-    a mirrored cart-pole is the mirrored push). It costs no expert query; the dataset and the
-    label counts hold the expert's labels only, and the GP holds twice as many points.
+    ``mirror=True`` also gives the GP the mirror image ``(mirror_inputs(x), -y)`` of every label:
+    the prior knowledge that the expert is odd in the state (cart-pole's dynamics and the PID are:
+    pushing a mirrored cart-pole is the mirrored push). For states the mirror is ``-x``
+    (:func:`negate`); for rendered frames it is a left-right flip (:func:`flip_width`). It costs
+    no expert query; the dataset and the label counts hold the expert's labels only, and the GP
+    holds twice as many points.
+
+    A visual novice (a GP whose ``feature`` is a CNN encoder) also trains its encoder: the
+    deep-kernel fit ``gp.fit(train_feature=True, **feature_fit_options)``. It is the expensive
+    part of a refit, so ``train_feature`` says when it runs: ``"always"``, ``"never"`` (a fixed
+    encoder), or ``"growth"`` (default): at the first refit and whenever the dataset has grown by
+    the factor ``feature_growth`` since the last encoder fit; the refits in between fit the GP
+    hyperparameters on the cached latents only.
+
+    Args:
+        gp (GPPolicy): the novice.
+        condition_online (bool): condition on each label between refits.
+        mirror (bool): add the mirror image of each label.
+        mirror_inputs (callable, optional): the mirror of the inputs (default :func:`negate`).
+        train_feature (str): ``"never"``, ``"always"`` or ``"growth"`` (only with a trainable feature).
+        feature_growth (float): dataset growth factor between encoder fits (``"growth"``), > 1.
+        feature_fit_options (dict, optional): keyword options of the deep-kernel fit.
+        aux_key (NestedKey, optional): dataset entry of the ground-truth state whose (scaled)
+            value the encoder's auxiliary head regresses (privileged information, training only).
+        aux_transform (callable, optional): maps ``rows[aux_key]`` to the auxiliary targets.
     """
 
-    def __init__(self, gp: nn.Module, *, condition_online: bool = True, mirror: bool = False):
+    def __init__(
+        self,
+        gp: nn.Module,
+        *,
+        condition_online: bool = True,
+        mirror: bool = False,
+        mirror_inputs=None,
+        train_feature: str = "never",
+        feature_growth: float = 1.5,
+        feature_fit_options: dict[str, Any] | None = None,
+        aux_key: NestedKey | None = None,
+        aux_transform=None,
+    ):
         self.module = gp
         self.condition_online = bool(condition_online)
         self.mirror = bool(mirror)
+        self.mirror_inputs = mirror_inputs or negate
+        self.train_feature = check_choice("novice.train_feature", train_feature, TRAIN_FEATURE_SCHEDULES)
+        self.feature_growth = float(feature_growth)
+        if not self.feature_growth > 1.0:
+            raise ValueError(f"novice.feature_growth={feature_growth!r}: must be > 1 (the dataset growth between encoder fits).")
+        self.feature_fit_options = dict(feature_fit_options or {})
+        self.aux_key = aux_key
+        self.aux_transform = aux_transform
         self.policy = gp
+        self._feature_fit_size = 0  # dataset rows at the last encoder fit
 
     def _augment(self, inputs: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if not self.mirror:
             return inputs, labels
-        return torch.cat([inputs, -inputs]), torch.cat([labels, -labels])
+        return torch.cat([inputs, self.mirror_inputs(inputs)]), torch.cat([labels, -labels])
 
     def condition(self, inputs: torch.Tensor, labels: torch.Tensor) -> None:
         if self.condition_online and inputs.shape[0] > 0:
             self.module.extend(*self._augment(inputs, labels))
 
-    def refit(self, inputs: torch.Tensor, labels: torch.Tensor) -> dict[str, Any]:
+    def _feature_fit_due(self, n: int) -> bool:
+        if self.train_feature == "never" or getattr(self.module, "feature", None) is None:
+            return False
+        if self.train_feature == "always" or self._feature_fit_size == 0:
+            return True
+        return n >= self.feature_growth * self._feature_fit_size
+
+    def refit(self, inputs: torch.Tensor, labels: torch.Tensor, rows=None) -> dict[str, Any]:
         start = time.perf_counter()
         self.module.set_data(*self._augment(inputs, labels))
-        result = self.module.fit()
+        n = inputs.shape[0]
+        info: dict[str, Any] = {}
+        if self._feature_fit_due(n):
+            options = dict(self.feature_fit_options)
+            if self.aux_key is not None:
+                if rows is None:
+                    raise ValueError("GPLearner: an auxiliary state loss needs the dataset rows (refit(..., rows=...)).")
+                targets = rows.get(self.aux_key).to(torch.float64)
+                if self.aux_transform is not None:
+                    targets = self.aux_transform(targets)
+                options["aux_targets"] = torch.cat([targets, -targets]) if self.mirror else targets
+            result = self.module.fit(train_feature=True, **options)
+            self._feature_fit_size = n
+            info["feature_fit"] = 1.0
+        else:
+            result = self.module.fit()
         ok = bool(getattr(result, "success", result.get("success", True) if isinstance(result, dict) else True))
-        return {"fit_seconds": time.perf_counter() - start, "fit_ok": float(ok)}
+        info.update({"fit_seconds": time.perf_counter() - start, "fit_ok": float(ok)})
+        return info
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"module": self.module.state_dict(), "feature_fit_size": self._feature_fit_size}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.module.load_state_dict(state["module"])
+        self._feature_fit_size = int(state.get("feature_fit_size", 0))
 
 
 class ActionFromLoc(TensorDictModuleBase):
@@ -164,7 +257,7 @@ class MLPLearner(NoviceLearner):
         self.loss.set_keys(action="loc")
         self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=self.lr)
 
-    def refit(self, inputs: torch.Tensor, labels: torch.Tensor) -> dict[str, Any]:
+    def refit(self, inputs: torch.Tensor, labels: torch.Tensor, rows=None) -> dict[str, Any]:
         start = time.perf_counter()
         labels = labels.to(torch.float32)
         self.rescale.fit(labels)

@@ -89,7 +89,9 @@ class DAggerTrainer:
         dataset (LabelledReplayBuffer): the aggregated dataset.
         total_frames (int): collection steps.
         refit_every (int): collection steps between refits (the collector's ``frames_per_batch``).
-        input_key (NestedKey): the dataset entry the novice learns from.
+        input_key (NestedKey): the dataset entry the novice learns from (``"pixels"`` for a visual novice).
+        policy_device (torch.device, optional): where the collector runs the novice (e.g. ``"cuda"``);
+            the env, the expert and the dataset stay on the env's device.
         logger: a TorchRL logger, or ``None``.
         run_dir (str or Path, optional): where checkpoints go; ``None`` writes none.
         progress (bool): show a tqdm progress bar.
@@ -105,6 +107,7 @@ class DAggerTrainer:
         total_frames: int,
         refit_every: int = 30,
         input_key: NestedKey = "observation",
+        policy_device: torch.device | str | None = None,
         logger=None,
         run_dir: str | Path | None = None,
         progress: bool = True,
@@ -116,6 +119,7 @@ class DAggerTrainer:
         self.total_frames = check_int("total_frames", total_frames, minimum=1)
         self.refit_every = check_int("refit_every", refit_every, minimum=1)
         self.input_key = input_key
+        self.policy_device = policy_device
         self.logger = logger
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.progress = bool(progress)
@@ -144,6 +148,7 @@ class DAggerTrainer:
             total_frames=frames,
             trust_policy=True,
             auto_register_policy_transforms=False,
+            **({"policy_device": self.policy_device} if self.policy_device is not None else {}),
         )
 
     def train(self) -> TrainResult:
@@ -219,7 +224,7 @@ class DAggerTrainer:
         if refit_due and self._labels_since_refit > 0:
             self._labels_since_refit = 0
             inputs, labels = self.dataset.inputs_and_labels(self.input_key)
-            fit_info = self.learner.refit(inputs, labels)
+            fit_info = self.learner.refit(inputs, labels, rows=self.dataset[:])
             self.result.refits += 1
             self.result.refit_seconds += fit_info.get("fit_seconds", 0.0)
             self.result.failed_fits += int(not fit_info.get("fit_ok", 1.0))

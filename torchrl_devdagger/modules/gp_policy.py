@@ -740,15 +740,18 @@ class GPPolicy(TensorDictModuleBase):
             return 1 if size <= small else None
         return threads
 
-    def _rebuild_cache(self) -> ExactGPPredictor:
-        return _call_with_threads(self._threads_for(int(self.num_data), 512), self._rebuild_cache_impl)
+    def _rebuild_cache(self, features: torch.Tensor | None = None) -> ExactGPPredictor:
+        return _call_with_threads(self._threads_for(int(self.num_data), 512), self._rebuild_cache_impl, features)
 
-    def _rebuild_cache_impl(self) -> ExactGPPredictor:
+    def _rebuild_cache_impl(self, features: torch.Tensor | None = None) -> ExactGPPredictor:
+        """Builds the prediction cache; ``features`` (``[n_data, input_dim]``, the current eval-mode
+        features of the training set, e.g. just computed by a deep-kernel fit) skips their recomputation."""
         if not self._watched:
             self._watch()
         predictor = self._predictor
         if (
-            predictor is not None
+            features is None
+            and predictor is not None
             and self._append_key is not None
             and self._state_key() == self._append_key
             and self._gp_values_unchanged()
@@ -765,7 +768,7 @@ class GPPolicy(TensorDictModuleBase):
         with torch.no_grad():
             # a load_state_dict/weight-sync may have changed num_data
             n_data = int(self.num_data)
-            F = self._train_features()
+            F = self._train_features() if features is None else features.detach().to(torch.float64)
             hp = {k: v.detach() for k, v in self.gp.hyperparameters().items()}
             jitter = self.jitter_levels[0]
             last_error = None
@@ -904,6 +907,7 @@ class GPPolicy(TensorDictModuleBase):
         train_feature: bool = False,
         optimizer: str = "lbfgs",
         objective: str | None = None,
+        **deep_kernel_kwargs: Any,
     ) -> FitResult:
         """Maximizes the exact marginal log-likelihood over the GP hyperparameters (warm start).
 
@@ -916,26 +920,78 @@ class GPPolicy(TensorDictModuleBase):
         hyperparameters and statistics are restored, a :class:`GPFitWarning` is emitted and the
         result has ``success=False``: this method does not raise for numerical failures.
 
+        With ``train_feature=True`` the feature module (e.g. a
+        :class:`~torchrl_devdagger.modules.PixelEncoder`) and the GP hyperparameters are trained
+        jointly on the exact marginal log-likelihood (deep kernel learning), see
+        :func:`~torchrl_devdagger.modules.fit_deep_kernel`, to which this call delegates; it ends
+        with the L-BFGS fit above on the eval-mode features. On failure the previous feature
+        weights, hyperparameters and statistics are restored (with a :class:`GPFitWarning`).
+
         Args:
             iterations (int, optional): maximum L-BFGS iterations (default ``fit_iterations`` for the
-                first fit, ``warm_fit_iterations`` afterwards).
-            train_feature (bool): joint (deep-kernel) training of the feature module. Not
-                implemented yet (raises ``NotImplementedError``); fit the feature separately.
-            optimizer (str): ``"lbfgs"`` (default, Adam as fallback) or ``"adam"``.
+                first fit, ``warm_fit_iterations`` afterwards). With ``train_feature=True``: the
+                maximum number of joint Adam steps (``DeepKernelFit.max_iterations``).
+            train_feature (bool): joint (deep-kernel) training of the feature module. Defaults to False.
+            optimizer (str): ``"lbfgs"`` (default, Adam as fallback) or ``"adam"`` (with
+                ``train_feature=True``: the optimizer of the final GP-only fit).
             objective (str, optional): ``"fast"`` or ``"gpytorch"`` (default: the constructor's).
+            **deep_kernel_kwargs: only with ``train_feature=True``: ``options``
+                (:class:`~torchrl_devdagger.modules.DeepKernelFit`), ``aux_targets``,
+                ``unlabelled_pairs`` and any :class:`~torchrl_devdagger.modules.DeepKernelFit` field
+                (e.g. ``feature_lr=3e-3``), passed to :func:`~torchrl_devdagger.modules.fit_deep_kernel`.
 
         Returns:
-            FitResult: success flag, final loss, iterations, evaluations, seconds, message.
+            FitResult: success flag, final loss, iterations, evaluations, seconds, message (a
+            :class:`~torchrl_devdagger.modules.DeepKernelFitResult` with ``train_feature=True``).
 
         Raises:
             RuntimeError: if there is no data.
-            NotImplementedError: for ``train_feature=True``.
+            NotImplementedError: for ``train_feature=True`` without a trainable feature module.
+            ValueError: for invalid options (and deep-kernel keywords without ``train_feature=True``).
         """
+        if train_feature:
+            from torchrl_devdagger.modules.deep_kernel import fit_deep_kernel
+
+            return fit_deep_kernel(self, iterations=iterations, optimizer=optimizer, objective=objective, **deep_kernel_kwargs)
+        if deep_kernel_kwargs:
+            raise ValueError(
+                f"GPPolicy.fit() got the deep-kernel option(s) {sorted(deep_kernel_kwargs)} without train_feature=True; "
+                "pass train_feature=True to train the feature module jointly, or drop them."
+            )
         return _call_with_threads(
             self._threads_for(self.n_data, 512), self._fit, iterations, train_feature, optimizer, objective
         )
 
-    def _fit(self, iterations, train_feature, optimizer, objective) -> FitResult:
+    def _input_statistics(self, F: torch.Tensor, differentiable: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(mean, std)`` standardizing the features ``F`` ``[n, d]``, by the policy's rules.
+
+        A constant feature gets std 1; ``input_normalization="none"`` gives ``(0, 1)``; a linear mean
+        without bias is not centred. ``differentiable=True`` (deep kernel training) keeps the graph
+        and avoids the NaN gradient of ``std`` at zero variance.
+        """
+        x_mean = F.mean(0)
+        if differentiable:
+            x_std = F.var(0, correction=0).clamp_min(1e-24).sqrt()
+        else:
+            x_std = F.std(0, correction=0)
+        x_std = torch.where(x_std > 1e-12 * x_mean.detach().abs().clamp_min(1.0), x_std, torch.ones_like(x_std))
+        if self.input_normalization == "none":
+            x_mean, x_std = torch.zeros_like(x_mean), torch.ones_like(x_std)
+        if self.mean == "linear" and not self.mean_bias:
+            x_mean = torch.zeros_like(x_mean)
+        return x_mean, x_std
+
+    def _target_statistics(self, Y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(mean, std)`` standardizing the targets ``Y`` ``[n, m]``, by the policy's rules."""
+        y_mean, y_std = Y.mean(0), Y.std(0, correction=0)
+        y_std = torch.where(y_std > 1e-12 * y_mean.abs().clamp_min(1.0), y_std, torch.ones_like(y_std))
+        if self.target_scale is not None:
+            y_mean, y_std = torch.zeros_like(y_mean), torch.full_like(y_std, self.target_scale)
+        if self.mean == "linear" and not self.mean_bias:
+            y_mean = torch.zeros_like(y_mean)
+        return y_mean, y_std
+
+    def _fit(self, iterations, train_feature, optimizer, objective, features: torch.Tensor | None = None) -> FitResult:
         t0 = time.perf_counter()
         n = self.n_data
         if n == 0:
@@ -944,13 +1000,7 @@ class GPPolicy(TensorDictModuleBase):
                 "policy.set_data(X, Y) or policy.extend(X, Y) first; without data the policy predicts the prior."
             )
         if train_feature:
-            raise NotImplementedError(
-                "GPPolicy.fit(train_feature=True) (joint deep-kernel training of the feature module through the "
-                "marginal likelihood) is not implemented yet. Train the feature module separately and call "
-                "fit(train_feature=False); the prediction cache picks up new feature weights automatically. "
-                "(Hook: the objective is differentiable w.r.t. the standardized inputs, so joint training only "
-                "needs the feature outputs to keep their graph and the feature parameters in the optimizer.)"
-            )
+            raise RuntimeError("GPPolicy._fit(train_feature=True): call fit(train_feature=True), which delegates to fit_deep_kernel.")
         if optimizer not in ("lbfgs", "adam"):
             raise ValueError(f"GPPolicy.fit(optimizer={optimizer!r}): expected 'lbfgs' or 'adam'.")
         objective = objective or self.objective
@@ -966,20 +1016,12 @@ class GPPolicy(TensorDictModuleBase):
         old_stats = [getattr(self, k).clone() for k in stats_names]
 
         with torch.no_grad():
-            F = self._train_features()
+            F = self._train_features() if features is None else features.detach().to(torch.float64)
             Y = self.train_targets[:n]
-            x_mean, x_std = F.mean(0), F.std(0, correction=0)
-            y_mean, y_std = Y.mean(0), Y.std(0, correction=0)
-            x_std = torch.where(x_std > 1e-12 * x_mean.abs().clamp_min(1.0), x_std, torch.ones_like(x_std))
-            y_std = torch.where(y_std > 1e-12 * y_mean.abs().clamp_min(1.0), y_std, torch.ones_like(y_std))
-            if self.input_normalization == "none":
-                x_mean, x_std = torch.zeros_like(x_mean), torch.ones_like(x_std)
-            if self.target_scale is not None:
-                y_mean, y_std = torch.zeros_like(y_mean), torch.full_like(y_std, self.target_scale)
-            if self.mean == "linear" and not self.mean_bias:
-                # Scale without centering, so that a zero offset in standardized units is a zero
-                # offset in output units, whatever the weights become.
-                x_mean, y_mean = torch.zeros_like(x_mean), torch.zeros_like(y_mean)
+            # (a linear mean without bias scales without centering, so that a zero offset in
+            # standardized units is a zero offset in output units, whatever the weights become)
+            x_mean, x_std = self._input_statistics(F)
+            y_mean, y_std = self._target_statistics(Y)
             if int(self.num_fits) > 0:
                 # warm start from the previous hyperparameters *in output units*: the new statistics
                 # re-express the previous optimum instead of silently changing it

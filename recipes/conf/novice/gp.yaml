@@ -16,3 +16,11 @@ condition_online: true       # condition on each label the moment it is taken (h
 capacity: 5000
 fit_iterations: 50
 warm_fit_iterations: 50
+pixels:                      # overrides for a visual novice (env.from_pixels=true): the GP lives on the encoder's latents
+  mean: constant             # the latent has no fixed sign convention: no odd linear mean
+  mean_bias: true
+  input_normalization: data  # latents standardized at each refit
+  initial_lengthscale: null
+  lengthscale_bounds: [0.05, 20.0]   # standardized latent units
+  lengthscale_prior: default
+  capacity: 2000             # with the mirror: twice the labels of a 1000-step run

@@ -15,3 +15,5 @@ condition_online: true
 capacity: 5000
 fit_iterations: 100
 warm_fit_iterations: 5
+pixels:                      # a visual paper novice: the same GP on the encoder's latents
+  capacity: 1000

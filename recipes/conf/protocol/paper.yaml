@@ -6,3 +6,4 @@ eval_random_action_prob: 0.2
 eval_episodes: 10
 train_frames: 1000
 bc_demo_steps: 200
+visual_bc_demo_steps: 1000   # visual IL (the paper's: 1000 expert frames)

@@ -1,0 +1,68 @@
+"""The visual comparison table: visual IL, vanilla DAgger and DevDAgger from pixels, and the encoder ablation.
+
+Every row runs a recipe with ``env.from_pixels=true``: the novice sees two stacked 64x64 frames
+and nothing else; its GP lives on the latents of a CNN encoder trained with it (deep kernel
+learning). Besides balanced duration and labels, each row reports how far its std can be
+trusted on held-out states (Spearman of std against the novice's error, AUROC of std for far
+against near states, 1- and 2-sigma coverage). A run whose ``results.json`` exists under
+``--runs`` is reused, not rerun.
+
+Usage::
+
+    python recipes/visual_table.py                      # paper protocol, 5 seeds, every row
+    python recipes/visual_table.py --rows devdagger,devdagger_paper_encoder --seeds 2
+
+Rows: see ``ROWS`` below (``--rows`` takes their keys). Runs go under --runs (default outputs/visual_table/).
+"""
+from __future__ import annotations
+
+import argparse
+import warnings
+from pathlib import Path
+
+from torchrl_devdagger.tables import Row, format_table_markdown, run_table, today, write_table
+
+CONF = Path(__file__).resolve().parent / "conf"
+PIX = ("env.from_pixels=true",)
+
+ROWS = {
+    "devdagger": Row("Visual DevDAgger (default encoder)", "devdagger", PIX),
+    "devdagger_paper_encoder": Row("Visual DevDAgger, the paper's encoder (no structure)", "devdagger", (*PIX, "encoder=paper")),
+    "devdagger_spectral": Row("Visual DevDAgger, (a) spectral-normalized residual encoder", "devdagger", (*PIX, "encoder=spectral")),
+    "devdagger_state_aux": Row("Visual DevDAgger, (b) auxiliary state head", "devdagger", (*PIX, "encoder=state_aux")),
+    "devdagger_self_supervised": Row("Visual DevDAgger, (c) self-supervised latent loss", "devdagger", (*PIX, "encoder=self_supervised")),
+    "devdagger_paper": Row("Visual DevDAgger as in the paper (paper encoder, GP and gate)", "devdagger",
+                           (*PIX, "encoder=paper", "novice=gp_paper", "gate=uncertainty_paper")),
+    "random_gate": Row("Visual, random gate at DevDAgger's query rate", "devdagger", (*PIX, "gate=random"), copy_query_rate=True),
+    "bc": Row("Visual IL, 1000 expert frames (default encoder)", "bc", PIX),
+    "bc_paper_encoder": Row("Visual IL, 1000 expert frames, the paper's encoder", "bc", (*PIX, "encoder=paper")),
+    "dagger_0.995": Row("Visual vanilla DAgger, gamma 0.995", "dagger", (*PIX, "gate.gamma=0.995")),
+    "dagger_0.999": Row("Visual vanilla DAgger, gamma 0.999", "dagger", (*PIX, "gate.gamma=0.999")),
+}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--protocol", default="paper", choices=["paper", "standard"])
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--rows", default=",".join(ROWS))
+    parser.add_argument("--runs", default="outputs/visual_table")
+    parser.add_argument("--device", default="cpu", help="cpu | cuda: where the novices live")
+    parser.add_argument("--out", default=None, help="also write the markdown table here (and a .json beside it)")
+    args = parser.parse_args()
+    warnings.filterwarnings("ignore")
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    extra = [f"device={args.device}"] if args.device != "cpu" else []
+    results = run_table(ROWS, args.rows.split(","), protocol=args.protocol, seeds=seeds, runs=Path(args.runs),
+                        extra=extra, conf=CONF)
+    header = (f"{args.protocol} protocol, visual, seeds {seeds.start}-{seeds.stop - 1}, measured {today()} "
+              f"(`python recipes/visual_table.py --protocol {args.protocol} --seeds {args.seeds}`)")
+    text = format_table_markdown(results, header=header, calibration=True)
+    print("\n" + text)
+    if args.out:
+        write_table(results, text, args.out)
+
+
+if __name__ == "__main__":
+    main()

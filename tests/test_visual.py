@@ -1,0 +1,114 @@
+"""The visual recipe plumbing: env options, budgets, the frame mirror, the encoder-fit schedule, a tiny run."""
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
+from torchrl_devdagger.dagger import GPLearner, flip_width
+from torchrl_devdagger.factories import collection_budget, env_options, make_dataset, make_protocol, novice_input_key
+
+
+PAPER = {"name": "paper", "max_steps": 100, "eval_random_action_prob": 0.2, "eval_episodes": 10,
+         "train_frames": 1000, "bc_demo_steps": 200, "visual_bc_demo_steps": 1000}
+
+
+def test_env_options_reads_the_pixel_fields_and_refuses_unknown_ones():
+    assert env_options({"name": "CartPole-v1"}) == {"from_pixels": False}
+    opts = env_options({"from_pixels": True, "frame_size": 32, "frames": 3, "crop": [140, 0, 200, 600]})
+    assert opts == {"from_pixels": True, "frame_size": 32, "frames": 3, "crop": (140, 0, 200, 600)}
+    assert novice_input_key({"from_pixels": True}) == "pixels"
+    assert novice_input_key(None) == "observation"
+    with pytest.raises(ValueError, match="frame_sise"):
+        env_options({"frame_sise": 64})
+    with pytest.raises(ValueError, match="env.frame_size"):
+        env_options({"from_pixels": True, "frame_size": 4})
+
+
+def test_bc_demo_budget_depends_on_the_observation():
+    protocol = make_protocol(PAPER)
+    bc = {"collector": {"total_frames": "bc_demo", "refit_every": "bc_demo"}}
+    assert collection_budget(bc, protocol) == (200, 200)
+    assert collection_budget({**bc, "env": {"from_pixels": True}}, protocol) == (1000, 1000)
+    assert collection_budget({"collector": {"total_frames": None}}, protocol) == (1000, 30)
+    with pytest.raises(ValueError, match="collector.total_frames"):
+        collection_budget({"collector": {"total_frames": "demo"}}, protocol)
+
+
+def test_visual_dataset_keeps_the_state_beside_the_frames_and_is_sized_to_the_run():
+    data = make_dataset({"max_size": None}, input_key="pixels", total_frames=120)
+    assert data.input_keys == ["pixels", "observation"] and data.max_size == 120
+    assert make_dataset({}, input_key="observation").input_keys == ["observation"]
+
+
+def test_flip_width_is_the_mirror_of_a_rendered_state():
+    from torchrl_devdagger.envs import make_cartpole_env
+
+    env = make_cartpole_env(from_pixels=True, frames=1, max_steps=10, seed=0)
+    env.reset()
+    gym_env = env.base_env._env.unwrapped
+
+    def frame(state):
+        gym_env.state = torch.tensor(state, dtype=torch.float64).numpy()
+        return env.transform[1]._apply_transform(torch.as_tensor(gym_env.render().copy()))
+
+    state = [0.3, 0.0, 0.04, 0.0]
+    mirrored = frame([-v for v in state])
+    other = frame([0.3, 0.0, -0.04, 0.0])
+    err = (flip_width(frame(state)) - mirrored).abs().mean()
+    assert err < 0.1 * (frame(state) - other).abs().mean()
+    env.close()
+
+
+class _FakeGP(torch.nn.Module):
+    """Records what GPLearner asks of a GP."""
+
+    def __init__(self):
+        super().__init__()
+        self.feature = torch.nn.Linear(1, 1)
+        self.calls = []
+
+    def set_data(self, X, Y):
+        self.X, self.Y = X, Y
+
+    def extend(self, X, Y):
+        pass
+
+    def fit(self, train_feature=False, **options):
+        self.calls.append((train_feature, options))
+        return {"success": True}
+
+
+def test_encoder_fit_schedule_and_mirrored_auxiliary_targets():
+    gp = _FakeGP()
+    learner = GPLearner(gp, mirror=True, mirror_inputs=flip_width, train_feature="growth", feature_growth=2.0,
+                        aux_key="observation", feature_fit_options={"state_weight": 1.0})
+    from tensordict import TensorDict
+
+    def refit(n):
+        x = torch.arange(n * 2 * 3, dtype=torch.float32).reshape(n, 1, 2, 3)
+        rows = TensorDict({"observation": torch.randn(n, 4)}, batch_size=[n])
+        learner.refit(x, torch.ones(n, 1), rows=rows)
+        return x, rows
+
+    x, rows = refit(10)
+    assert gp.X.shape[0] == 20 and torch.equal(gp.X[10:], x.flip(-1)) and torch.equal(gp.Y[10:], -torch.ones(10, 1))
+    trained, options = gp.calls[-1]
+    assert trained and options["state_weight"] == 1.0
+    assert torch.equal(options["aux_targets"], torch.cat([rows["observation"], -rows["observation"]]).double())
+    refit(15)
+    assert gp.calls[-1][0] is False  # grew by 1.5 < 2: GP hyperparameters only
+    refit(20)
+    assert gp.calls[-1][0] is True
+    state = learner.state_dict()
+    fresh = GPLearner(_FakeGP(), train_feature="growth", feature_growth=2.0)
+    fresh.module.load_state_dict = lambda s: None
+    fresh.load_state_dict(state)
+    assert fresh._feature_fit_size == 20
+    with pytest.raises(ValueError, match="novice.train_feature"):
+        GPLearner(_FakeGP(), train_feature="sometimes")
+    with pytest.raises(ValueError, match="feature_growth"):
+        GPLearner(_FakeGP(), feature_growth=1.0)
