@@ -24,16 +24,21 @@ from torchrl_devdagger.tables import Row, format_table_markdown, run_table, toda
 
 CONF = Path(__file__).resolve().parent / "conf"
 PIX = ("env.from_pixels=true",)
+# Visual DevDAgger's collection: the expert drives (and labels) the first episode, and a uniform
+# random action replaces the executed one 20% of the time (DART-style), so the gate sees the
+# perturbed states that the noisy evaluation reaches. Without these the visual gate asked for
+# 3-5 labels beyond the warm-up and the novice balanced 36 steps (seed 0; README "Visual results").
+DEV = (*PIX, "gate.warmup_steps=100", "collector.random_action_prob=0.2")
 
 ROWS = {
-    "devdagger": Row("Visual DevDAgger (default encoder)", "devdagger", PIX),
-    "devdagger_paper_encoder": Row("Visual DevDAgger, the paper's encoder (no structure)", "devdagger", (*PIX, "encoder=paper")),
-    "devdagger_spectral": Row("Visual DevDAgger, (a) spectral-normalized residual encoder", "devdagger", (*PIX, "encoder=spectral")),
-    "devdagger_state_aux": Row("Visual DevDAgger, (b) auxiliary state head", "devdagger", (*PIX, "encoder=state_aux")),
-    "devdagger_self_supervised": Row("Visual DevDAgger, (c) self-supervised latent loss", "devdagger", (*PIX, "encoder=self_supervised")),
+    "devdagger": Row("Visual DevDAgger, (b) auxiliary state head (the default encoder)", "devdagger", DEV),
+    "devdagger_no_noise": Row("Visual DevDAgger without the training noise and warm-up episode", "devdagger", PIX),
+    "devdagger_paper_encoder": Row("Visual DevDAgger, the paper's encoder (no structure)", "devdagger", (*DEV, "encoder=paper")),
+    "devdagger_spectral": Row("Visual DevDAgger, (a) spectral-normalized residual encoder", "devdagger", (*DEV, "encoder=spectral")),
+    "devdagger_self_supervised": Row("Visual DevDAgger, (c) self-supervised latent loss", "devdagger", (*DEV, "encoder=self_supervised")),
     "devdagger_paper": Row("Visual DevDAgger as in the paper (paper encoder, GP and gate)", "devdagger",
                            (*PIX, "encoder=paper", "novice=gp_paper", "gate=uncertainty_paper")),
-    "random_gate": Row("Visual, random gate at DevDAgger's query rate", "devdagger", (*PIX, "gate=random"), copy_query_rate=True),
+    "random_gate": Row("Visual, random gate at DevDAgger's query rate", "devdagger", (*DEV, "gate=random"), copy_query_rate=True),
     "bc": Row("Visual IL, 1000 expert frames (default encoder)", "bc", PIX),
     "bc_paper_encoder": Row("Visual IL, 1000 expert frames, the paper's encoder", "bc", (*PIX, "encoder=paper")),
     "dagger_0.995": Row("Visual vanilla DAgger, gamma 0.995", "dagger", (*PIX, "gate.gamma=0.995")),

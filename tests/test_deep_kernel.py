@@ -137,7 +137,7 @@ def test_cached_latents_are_the_eval_mode_latents():
     # batch norm holds the statistics of the whole training set
     bn = enc.conv[1]
     with torch.no_grad():
-        pre = enc.conv[0](X)
+        pre = enc.conv[0]((X - enc.pixel_mean) / enc.pixel_scale)  # after the fixed input standardization
     torch.testing.assert_close(bn.running_mean, pre.mean((0, 2, 3)), rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(bn.running_var, pre.var((0, 2, 3)), rtol=1e-3, atol=1e-5)
 
@@ -245,7 +245,7 @@ def test_state_regression_without_head_ties_latents_to_the_state():
     X, pos, _ = _squares(64, gen)
     policy = GPPolicy(2, feature=PixelEncoder(2, image_size=S, blocks=2), capacity=64)
     policy.set_data(X, torch.sin(2 * math.pi * pos[:, :1]).double())
-    res = policy.fit(train_feature=True, max_iterations=40, batch_size=16, aux_targets=pos, state_weight=2.0)
+    res = policy.fit(train_feature=True, max_iterations=80, batch_size=16, aux_targets=pos, state_weight=2.0)
     assert res.success, res.message
     state = res.term_history["state"]
     assert len(state) == res.iterations and state[res.best_iteration] < 0.5 * state[0]

@@ -112,3 +112,39 @@ def test_encoder_fit_schedule_and_mirrored_auxiliary_targets():
         GPLearner(_FakeGP(), train_feature="sometimes")
     with pytest.raises(ValueError, match="feature_growth"):
         GPLearner(_FakeGP(), feature_growth=1.0)
+
+
+def test_visual_devdagger_recipe_end_to_end(tmp_path):
+    """A tiny visual DevDAgger run through the recipe: pixels in, encoder trained, calibration out."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from torchrl_devdagger.modules import GPPolicy
+    from torchrl_devdagger.modules.encoders import make_encoder
+    from torchrl_devdagger.recipe import run_recipe
+    from torchrl_devdagger.tables import CONF
+
+    overrides = [
+        "protocol=paper", "env.from_pixels=true", "collector.total_frames=40", "collector.refit_every=20",
+        "encoder.max_iterations=4", "protocol.eval_episodes=1", "diagnostics.episodes=1", "diagnostics.figures=true",
+        "progress=false", "logger=none", "gate.warmup_steps=10",
+    ]
+    with initialize_config_dir(config_dir=str(CONF), version_base=None, job_name="test"):
+        cfg = OmegaConf.to_container(compose(config_name="devdagger", overrides=overrides), resolve=True)
+    torch.manual_seed(0)
+    results = run_recipe(cfg, tmp_path)
+    assert results["train"]["frames"] == 40
+    # warm-up steps the gate would have queried anyway are not counted as forced
+    assert 0 < results["forced_labels"] <= 10 and 10 <= results["expert_labels"] <= 40
+    cal = results["calibration"]
+    assert cal["n"] > 0 and 0.0 <= cal["coverage_1sigma"] <= cal["coverage_2sigma"] <= 1.0
+    assert (tmp_path / "latent_space.png").stat().st_size > 0
+    # the saved novice rebuilds its encoder from the file (weights only) and reads frames
+    novice = GPPolicy.load(tmp_path / "novice.pt")
+    assert novice.n_data == 2 * results["expert_labels"]  # mirror: the flipped frames too
+    assert bool(novice.feature.input_statistics_set) and novice.feature.state_head is not None
+    frames = novice.get_data()[0][:3]
+    loc, scale, _ = novice.predict(frames)
+    assert loc.shape == (3, 1) and torch.isfinite(scale).all() and (scale > 0).all()
+    again = GPPolicy.load(tmp_path / "novice.pt", feature=make_encoder("plain", state_head_dim=2))
+    torch.testing.assert_close(again.predict(frames)[0], loc)

@@ -110,7 +110,9 @@ def novice_input_key(env_cfg: Mapping[str, Any] | None) -> str:
     return "pixels" if env_options(env_cfg)["from_pixels"] else "observation"
 
 
-ENCODER_FIT_OPTIONS = ("feature_lr", "gp_lr", "weight_decay", "max_iterations", "patience", "min_delta", "state_weight", "ssl_weight")
+ENCODER_FIT_OPTIONS = (
+    "feature_lr", "gp_lr", "weight_decay", "max_iterations", "batch_size", "patience", "min_delta", "state_weight", "ssl_weight",
+)
 
 
 def make_encoder(cfg: Mapping[str, Any] | None, *, in_channels: int, frame_size: int):
@@ -221,7 +223,9 @@ def make_learner(
         if state_weight > 0:
             fit_options["state_weight"] = state_weight
             learner_options.update(aux_key="observation", aux_transform=make_feature("paper"))
-        if not float(fit_options.get("ssl_weight", 0.0)) > 0:
+        if float(fit_options.get("ssl_weight", 0.0)) > 0:
+            learner_options["pairs_key"] = ("next", "pixels")
+        else:
             fit_options.pop("ssl_weight", None)
         learner_options.update(
             mirror_inputs=flip_width,
@@ -286,10 +290,22 @@ def make_training_env(
     *,
     seed: int,
     execute_expert: bool = True,
+    random_action_prob: float = 0.0,
 ):
-    """The collection env: cart-pole at the protocol's cap (no evaluation noise) + the query transform."""
+    """The collection env: cart-pole at the protocol's cap + the query transform.
+
+    ``random_action_prob`` (``collector.random_action_prob``, default 0: the paper's training has
+    no noise) replaces the executed action, expert's or novice's, by a uniform random one with that
+    probability, as DART injects noise into demonstrations: the run visits (and the gate can ask
+    about) the perturbed states an evaluation with noise reaches. Labels stay the expert's
+    commands at the visited states.
+    """
     name = check_choice("env.name", _get(env_cfg, "name", "CartPole-v1"), ENV_NAMES)
-    env = make_env(name, max_steps=protocol.max_steps, seed=seed, **env_options(env_cfg))
+    env = make_env(
+        name, max_steps=protocol.max_steps, seed=seed,
+        random_action_prob=check_probability("collector.random_action_prob", random_action_prob),
+        **env_options(env_cfg),
+    )
     env.append_transform(ExpertQueryTransform(expert, gate, execute_expert=execute_expert))
     return env
 
@@ -312,16 +328,21 @@ def make_eval_env_fn(env_cfg: Mapping[str, Any] | None, protocol: Protocol):
 
 
 def make_dataset(
-    cfg: Mapping[str, Any] | None, *, input_key: str = "observation", total_frames: int | None = None
+    cfg: Mapping[str, Any] | None,
+    *,
+    input_key: str = "observation",
+    total_frames: int | None = None,
+    extra_keys: tuple = (),
 ) -> LabelledReplayBuffer:
     """The aggregated dataset from the ``dataset`` config group.
 
     It stores the novice's input entry and, for a visual novice, the ground-truth state beside the
     frames (for an auxiliary state loss and the calibration diagnostics; the novice never reads
-    it). ``dataset.max_size: null`` sizes the storage to ``total_frames`` (a run cannot take more
+    it), and any ``extra_keys`` (``("next", "pixels")`` for a self-supervised loss). ``dataset.max_size: null`` sizes the storage to ``total_frames`` (a run cannot take more
     labels than it collects steps; frames are 96 kB a row, so the storage is not oversized).
     """
     keys = [input_key] if input_key == "observation" else [input_key, "observation"]
+    keys += [k for k in extra_keys if k not in keys]
     max_size = _get(cfg, "max_size")
     if max_size is None:
         max_size = total_frames if total_frames is not None else 5000

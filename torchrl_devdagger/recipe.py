@@ -155,9 +155,12 @@ def run_recipe(cfg: Mapping[str, Any], run_dir: str | Path, *, resume: bool = Fa
     env = make_training_env(
         cfg.get("env"), protocol, expert, gate, seed=seed,
         execute_expert=bool(collector_cfg.get("execute_expert", True)),
+        random_action_prob=float(collector_cfg.get("random_action_prob") or 0.0),
     )
     learner = make_learner(cfg.get("novice", {}), env_cfg=cfg.get("env"), encoder_cfg=cfg.get("encoder"), device=device)
-    dataset = make_dataset(cfg.get("dataset"), input_key=input_key, total_frames=total_frames)
+    pairs_key = getattr(learner, "pairs_key", None)
+    dataset = make_dataset(cfg.get("dataset"), input_key=input_key, total_frames=total_frames,
+                           extra_keys=(pairs_key,) if pairs_key is not None else ())
     logger = make_logger(cfg.get("logger"), run_dir)
 
     # collect and refit inside TorchRL's collector

@@ -3,7 +3,7 @@ defaults:
   - protocol: standard
   - novice: gp
   - gate: always
-  - encoder: paper        # the visual novice's CNN (used with env.from_pixels=true)
+  - encoder: state_aux    # the visual novice's CNN (env.from_pixels=true): paper | state_aux | spectral | self_supervised
   - logger: csv
   - _self_
 
@@ -21,6 +21,7 @@ collector:
   total_frames: bc_demo    # the protocol's demonstrations: bc_demo_steps (state) or visual_bc_demo_steps (pixels)
   refit_every: bc_demo     # one fit, on all demonstrations
   execute_expert: true     # where queried, the expert's action is executed (the paper's choice)
+  random_action_prob: 0.0  # DART-style noise: a uniform random action replaces the executed one this often
 dataset:
   max_size: null           # null: collector.total_frames rows (a run cannot take more labels)
   label_mode: expert       # expert | expert_and_novice (the authors' self-labelling, for faithfulness runs)

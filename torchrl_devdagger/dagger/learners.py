@@ -100,6 +100,8 @@ class GPLearner(NoviceLearner):
         aux_key (NestedKey, optional): dataset entry of the ground-truth state whose (scaled)
             value the encoder's auxiliary head regresses (privileged information, training only).
         aux_transform (callable, optional): maps ``rows[aux_key]`` to the auxiliary targets.
+        pairs_key (NestedKey, optional): dataset entry of the observation that followed each input
+            (``("next", "pixels")``): the consecutive pairs of the self-supervised loss.
     """
 
     def __init__(
@@ -114,6 +116,7 @@ class GPLearner(NoviceLearner):
         feature_fit_options: dict[str, Any] | None = None,
         aux_key: NestedKey | None = None,
         aux_transform=None,
+        pairs_key: NestedKey | None = None,
     ):
         self.module = gp
         self.condition_online = bool(condition_online)
@@ -126,6 +129,7 @@ class GPLearner(NoviceLearner):
         self.feature_fit_options = dict(feature_fit_options or {})
         self.aux_key = aux_key
         self.aux_transform = aux_transform
+        self.pairs_key = pairs_key
         self.policy = gp
         self._feature_fit_size = 0  # dataset rows at the last encoder fit
 
@@ -159,6 +163,11 @@ class GPLearner(NoviceLearner):
                 if self.aux_transform is not None:
                     targets = self.aux_transform(targets)
                 options["aux_targets"] = torch.cat([targets, -targets]) if self.mirror else targets
+            if self.pairs_key is not None:
+                if rows is None:
+                    raise ValueError("GPLearner: a self-supervised loss needs the dataset rows (refit(..., rows=...)).")
+                pairs = torch.stack([inputs, rows.get(self.pairs_key)], 1)  # consecutive frame stacks
+                options["unlabelled_pairs"] = torch.cat([pairs, self.mirror_inputs(pairs)]) if self.mirror else pairs
             result = self.module.fit(train_feature=True, **options)
             self._feature_fit_size = n
             info["feature_fit"] = 1.0

@@ -604,6 +604,9 @@ def _fit_impl(policy, options, X, Y, T, P, head, optimizer, objective, t0) -> De
     device = policy.device
     stats_names = ("input_mean", "input_std", "target_mean", "target_std")
     snap_feature = _clone_state(feature)
+    set_stats = getattr(feature, "set_input_statistics", None)
+    if callable(set_stats) and not bool(getattr(feature, "input_statistics_set", True)):
+        set_stats(X)  # the input standardization is fixed at the first deep-kernel fit
     snap_gp = _clone_state(policy.gp)
     snap_stats = [getattr(policy, k).detach().clone() for k in stats_names]
     snap_num_fits = policy.num_fits.detach().clone()

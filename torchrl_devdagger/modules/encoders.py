@@ -155,6 +155,8 @@ class PixelEncoder(nn.Module):
             ``()`` for a single linear layer.
         spectral_coeff (float): Lipschitz bound of each residual branch (``"spectral_residual"``),
             in ``(0, 1)``. Defaults to 0.95.
+        input_standardization (bool): standardize inputs by a mean image and a residual std fixed
+            from data (:meth:`set_input_statistics`; the first deep-kernel fit sets them). Defaults to True.
         state_head_dim (int): if > 0, adds ``state_head = nn.Linear(latent_dim, state_head_dim)``,
             an auxiliary head regressing the simulator's state from the latent during deep kernel
             training (not used by :meth:`forward`). Defaults to 0 (no head).
@@ -188,6 +190,7 @@ class PixelEncoder(nn.Module):
         hidden_sizes: Sequence[int] | None = None,
         spectral_coeff: float = 0.95,
         state_head_dim: int = 0,
+        input_standardization: bool = True,
     ) -> None:
         super().__init__()
         latent_dim = check_int("PixelEncoder(latent_dim)", latent_dim, minimum=1)
@@ -264,6 +267,31 @@ class PixelEncoder(nn.Module):
                 head.append(nn.ReLU())
         self.head = nn.Sequential(*head)
         self.state_head = nn.Linear(latent_dim, state_head_dim) if state_head_dim > 0 else None
+        self.input_standardization = bool(input_standardization)
+        # (x - pixel_mean) / pixel_scale: a rendered scene is mostly static background, and the
+        # pole's sub-pixel moves are a few percent of a pixel's intensity; without this the first
+        # layer sees a near-constant image. Set from data by set_input_statistics (the first
+        # deep-kernel fit does it), then fixed.
+        self.register_buffer("pixel_mean", torch.zeros(in_channels, height, width))
+        self.register_buffer("pixel_scale", torch.ones(()))
+        self.register_buffer("input_statistics_set", torch.zeros((), dtype=torch.bool))
+
+    @torch.no_grad()
+    def set_input_statistics(self, x: torch.Tensor) -> None:
+        """Fixes the input standardization to the mean image and the residual std of images ``x`` ``[N, C, H, W]``."""
+        if not self.input_standardization:
+            return
+        if x.ndim != 4 or tuple(x.shape[1:]) != self.input_shape or x.shape[0] == 0:
+            raise ValueError(
+                f"PixelEncoder.set_input_statistics: expected images [N >= 1, {', '.join(map(str, self.input_shape))}], "
+                f"got {tuple(x.shape)}."
+            )
+        x = x.to(self.pixel_mean.dtype) / (255.0 if not x.is_floating_point() else 1.0)
+        mean = x.mean(0)
+        scale = (x - mean).std()
+        self.pixel_mean.copy_(mean)
+        self.pixel_scale.copy_(scale if float(scale) > 1e-6 else torch.ones_like(scale))
+        self.input_statistics_set.fill_(True)
 
     @property
     def input_shape(self) -> tuple[int, int, int]:
@@ -282,6 +310,7 @@ class PixelEncoder(nn.Module):
             "hidden_sizes": list(self.hidden_sizes),
             "spectral_coeff": self.spectral_coeff,
             "state_head_dim": self.state_head_dim,
+            "input_standardization": self.input_standardization,
         }
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -302,6 +331,8 @@ class PixelEncoder(nn.Module):
         x = x.reshape(-1, *shape)
         if x.shape[0] == 0:
             return x.new_zeros(*batch, self.latent_dim)
+        if self.input_standardization:
+            x = (x - self.pixel_mean) / self.pixel_scale
         z = self.head(self.conv(x))
         return z.reshape(*batch, self.latent_dim)
 
@@ -351,7 +382,7 @@ def make_encoder(name_or_cfg: str | Mapping[str, Any] | PixelEncoder = "plain", 
         )
     cfg.update(overrides)
     allowed = ("latent_dim", "in_channels", "image_size", "architecture", "blocks", "channels", "hidden_sizes",
-               "spectral_coeff", "state_head_dim")
+               "spectral_coeff", "state_head_dim", "input_standardization")
     unknown = sorted(set(cfg) - set(allowed))
     if unknown:
         raise ValueError(f"make_encoder: unknown config key(s) {unknown}; allowed: {', '.join(allowed)}.")

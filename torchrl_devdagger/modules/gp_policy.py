@@ -837,7 +837,11 @@ class GPPolicy(TensorDictModuleBase):
                         f"observation shape {obs_shape} of the training data."
                     )
                 batch_shape = x.shape[: x.ndim - k]
-                f = self._features(x.reshape(-1, *obs_shape))
+                x = x.reshape(-1, *obs_shape)
+                if self._feature_in_float64:
+                    f = self._features(x)
+                else:  # a CNN on one observation: one thread (tiny ops are slow across busy cores)
+                    f = _call_with_threads(self._threads_for(x.shape[0], 64), self._features, x)
             else:  # feature module, no data yet: let the feature module handle the batch dims
                 f = self._features(x)
                 batch_shape = f.shape[:-1]
@@ -1257,6 +1261,8 @@ class GPPolicy(TensorDictModuleBase):
             feature_cfg = None
         elif isinstance(feature, FeatureScaling):
             feature_cfg = feature.to_config()
+        elif type(feature).__name__ == "PixelEncoder" and hasattr(feature, "config"):
+            feature_cfg = {"type": "PixelEncoder", **feature.config()}  # rebuilt by load(), no code in the file
         else:
             feature_cfg = {"type": "module", "class": f"{type(feature).__module__}.{type(feature).__qualname__}"}
         payload = {
@@ -1302,6 +1308,10 @@ class GPPolicy(TensorDictModuleBase):
         if feature is None and feature_cfg is not None:
             if feature_cfg.get("type") == "FeatureScaling":
                 feature = FeatureScaling.from_config(feature_cfg)
+            elif feature_cfg.get("type") == "PixelEncoder":
+                from torchrl_devdagger.modules.encoders import make_encoder
+
+                feature = make_encoder(feature_cfg)
             else:
                 raise ValueError(
                     f"GPPolicy.load({str(path)!r}): the policy was saved with a feature module of class "
