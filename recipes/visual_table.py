@@ -29,6 +29,7 @@ PIX = ("env.from_pixels=true",)
 # perturbed states that the noisy evaluation reaches. Without these the visual gate asked for
 # 3-5 labels beyond the warm-up and the novice balanced 36 steps (seed 0; README "Visual results").
 DEV = (*PIX, "gate.warmup_steps=100", "collector.random_action_prob=0.2")
+DAGGER = (*PIX, "encoder.feature_growth=3", "+novice.pixels.warm_fit_iterations=10")
 
 ROWS = {
     "devdagger": Row("Visual DevDAgger, (b) auxiliary state head (the default encoder)", "devdagger", DEV),
@@ -41,8 +42,10 @@ ROWS = {
     "random_gate": Row("Visual, random gate at DevDAgger's query rate", "devdagger", (*DEV, "gate=random"), copy_query_rate=True),
     "bc": Row("Visual IL, 1000 expert frames (default encoder)", "bc", PIX),
     "bc_paper_encoder": Row("Visual IL, 1000 expert frames, the paper's encoder", "bc", (*PIX, "encoder=paper")),
-    "dagger_0.995": Row("Visual vanilla DAgger, gamma 0.995", "dagger", (*PIX, "gate.gamma=0.995")),
-    "dagger_0.999": Row("Visual vanilla DAgger, gamma 0.999", "dagger", (*PIX, "gate.gamma=0.999")),
+    # 1000 labels: the encoder is retrained at 30, 90, 270 and 810 labels and the GP-only refits
+    # between take 10 L-BFGS iterations, to keep a run near 10 minutes on 2 cores.
+    "dagger_0.995": Row("Visual vanilla DAgger, gamma 0.995", "dagger", (*DAGGER, "gate.gamma=0.995")),
+    "dagger_0.999": Row("Visual vanilla DAgger, gamma 0.999", "dagger", (*DAGGER, "gate.gamma=0.999")),
 }
 
 

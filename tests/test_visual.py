@@ -148,3 +148,20 @@ def test_visual_devdagger_recipe_end_to_end(tmp_path):
     assert loc.shape == (3, 1) and torch.isfinite(scale).all() and (scale > 0).all()
     again = GPPolicy.load(tmp_path / "novice.pt", feature=make_encoder("plain", state_head_dim=2))
     torch.testing.assert_close(again.predict(frames)[0], loc)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_visual_recipe_runs_its_novice_on_cuda(tmp_path):
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from torchrl_devdagger.recipe import run_recipe
+    from torchrl_devdagger.tables import CONF
+
+    overrides = ["protocol=paper", "env.from_pixels=true", "device=cuda", "collector.total_frames=40",
+                 "collector.refit_every=20", "encoder.max_iterations=4", "protocol.eval_episodes=1",
+                 "diagnostics.episodes=1", "progress=false", "logger=none", "gate.warmup_steps=10"]
+    with initialize_config_dir(config_dir=str(CONF), version_base=None, job_name="test"):
+        cfg = OmegaConf.to_container(compose(config_name="devdagger", overrides=overrides), resolve=True)
+    results = run_recipe(cfg, tmp_path)
+    assert results["train"]["frames"] == 40 and results["expert_labels"] >= 10

@@ -889,8 +889,13 @@ class GPPolicy(TensorDictModuleBase):
             x = tensordict.get(in_keys[0])
         else:
             x = torch.cat([tensordict.get(k) for k in in_keys], -1)
+        out_device = x.device
+        if out_device != self.device:  # e.g. a CPU env driving a CUDA novice outside a collector
+            x = x.to(self.device)
         with torch.no_grad():
             loc, scale, latent = self._predict_stacked(x, self._in_key_names).unbind(0)
+            if out_device != loc.device:
+                loc, scale, latent = loc.to(out_device), scale.to(out_device), latent.to(out_device)
             tensordict.set(self.loc_key, loc)
             tensordict.set(self.scale_key, scale)
             tensordict.set(self.latent_scale_key, latent)
@@ -898,9 +903,9 @@ class GPPolicy(TensorDictModuleBase):
             if self.prior_std_key is not None or self.latent_prior_std_key is not None:
                 predictor = self._predictor  # the cache the call above used
                 if self.prior_std_key is not None:
-                    tensordict.set(self.prior_std_key, predictor.prior_std.to(loc.dtype).expand(loc.shape))
+                    tensordict.set(self.prior_std_key, predictor.prior_std.to(loc).expand(loc.shape))
                 if self.latent_prior_std_key is not None:
-                    tensordict.set(self.latent_prior_std_key, predictor.latent_prior_std.to(loc.dtype).expand(loc.shape))
+                    tensordict.set(self.latent_prior_std_key, predictor.latent_prior_std.to(loc).expand(loc.shape))
         return tensordict
 
     # ================================================================== fit
