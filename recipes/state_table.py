@@ -17,11 +17,9 @@ rate), dagger_0.995, dagger_0.999, dagger_mlp, bc_gp, bc_gp_paper, bc_mlp. Runs 
 """
 from __future__ import annotations
 
-import argparse
-import warnings
 from pathlib import Path
 
-from torchrl_devdagger.tables import Row, format_table_markdown, run_table, today, write_table
+from torchrl_devdagger.tables import Row, table_cli
 
 CONF = Path(__file__).resolve().parent / "conf"
 
@@ -42,22 +40,8 @@ ROWS = {
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--protocol", default="paper", choices=["paper", "standard"])
-    parser.add_argument("--seeds", type=int, default=5)
-    parser.add_argument("--rows", default=",".join(ROWS))
-    parser.add_argument("--runs", default="outputs/state_table")
-    parser.add_argument("--out", default=None, help="also write the markdown table here (and a .json beside it)")
-    args = parser.parse_args()
-    warnings.filterwarnings("ignore")
-    results = run_table(ROWS, args.rows.split(","), protocol=args.protocol, seeds=range(args.seeds),
-                        runs=Path(args.runs), conf=CONF)
-    header = (f"{args.protocol} protocol, {args.seeds} training seeds, measured {today()} "
-              f"(`python recipes/state_table.py --protocol {args.protocol} --seeds {args.seeds}`)")
-    text = format_table_markdown(results, header=header, calibration=True)
-    print("\n" + text)
-    if args.out:
-        write_table(results, text, args.out)
+    table_cli(ROWS, script="recipes/state_table.py", description=__doc__.splitlines()[0], default_runs="outputs/state_table", conf=CONF,
+              label="")
 
 
 if __name__ == "__main__":

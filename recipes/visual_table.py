@@ -16,11 +16,9 @@ Rows: see ``ROWS`` below (``--rows`` takes their keys). Runs go under --runs (de
 """
 from __future__ import annotations
 
-import argparse
-import warnings
 from pathlib import Path
 
-from torchrl_devdagger.tables import Row, format_table_markdown, run_table, today, write_table
+from torchrl_devdagger.tables import Row, table_cli
 
 CONF = Path(__file__).resolve().parent / "conf"
 PIX = ("env.from_pixels=true",)
@@ -50,26 +48,8 @@ ROWS = {
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--protocol", default="paper", choices=["paper", "standard"])
-    parser.add_argument("--seeds", type=int, default=5)
-    parser.add_argument("--first-seed", type=int, default=0)
-    parser.add_argument("--rows", default=",".join(ROWS))
-    parser.add_argument("--runs", default="outputs/visual_table")
-    parser.add_argument("--device", default="cpu", help="cpu | cuda: where the novices live")
-    parser.add_argument("--out", default=None, help="also write the markdown table here (and a .json beside it)")
-    args = parser.parse_args()
-    warnings.filterwarnings("ignore")
-    seeds = range(args.first_seed, args.first_seed + args.seeds)
-    extra = [f"device={args.device}"] if args.device != "cpu" else []
-    results = run_table(ROWS, args.rows.split(","), protocol=args.protocol, seeds=seeds, runs=Path(args.runs),
-                        extra=extra, conf=CONF)
-    header = (f"{args.protocol} protocol, visual, seeds {seeds.start}-{seeds.stop - 1}, measured {today()} "
-              f"(`python recipes/visual_table.py --protocol {args.protocol} --seeds {args.seeds}`)")
-    text = format_table_markdown(results, header=header, calibration=True)
-    print("\n" + text)
-    if args.out:
-        write_table(results, text, args.out)
+    table_cli(ROWS, script="recipes/visual_table.py", description=__doc__.splitlines()[0], default_runs="outputs/visual_table", conf=CONF,
+              label=", visual")
 
 
 if __name__ == "__main__":

@@ -165,3 +165,34 @@ def test_visual_recipe_runs_its_novice_on_cuda(tmp_path):
         cfg = OmegaConf.to_container(compose(config_name="devdagger", overrides=overrides), resolve=True)
     results = run_recipe(cfg, tmp_path)
     assert results["train"]["frames"] == 40 and results["expert_labels"] >= 10
+
+
+def test_tables_reuse_finished_runs_and_summarize_them(tmp_path):
+    import json
+
+    from torchrl_devdagger.tables import Row, format_table_markdown, run_table
+
+    rows = {"dev": Row("DevDAgger", "devdagger", ("env.from_pixels=true",)),
+            "rand": Row("random gate", "devdagger", ("gate=random",), copy_query_rate=True)}
+
+    def fake(run_dir, lengths, labels, rate, spearman):
+        run_dir.mkdir(parents=True)
+        (run_dir / "results.json").write_text(json.dumps({
+            "expert_labels": labels, "forced_labels": 1, "novice": {"episode_lengths": lengths},
+            "expert": {"episode_lengths": [100, 100]}, "random": {"episode_lengths": [20, 22]},
+            "train": {"frames": 1000, "query_rate": rate, "wall_seconds": 60.0},
+            "calibration": {"spearman_std_error": spearman, "auroc_far_near": 0.5, "coverage_1sigma": 0.6, "coverage_2sigma": 0.9},
+        }))
+
+    base = tmp_path / "paper"
+    for seed, lengths in ((0, [50, 70]), (1, [90, 90])):
+        fake(base / f"devdagger_protocol-paper_env.from_pixels-true_seed{seed}", lengths, 10 + seed, 0.1, 0.2 * (seed + 1))
+    with pytest.raises(ValueError, match="copies a DevDAgger row"):
+        run_table(rows, ["rand"], protocol="paper", seeds=range(2), runs=tmp_path, progress=False)
+    (result,) = run_table(rows, ["dev"], protocol="paper", seeds=range(2), runs=tmp_path, progress=False)
+    assert result.stats.mean_balanced_duration == 75.0 and result.labels == 10.5
+    assert result.calibration["spearman_std_error"] == pytest.approx(0.3)
+    text = format_table_markdown([result], header="h", calibration=True)
+    assert "| DevDAgger | 75.0 +-" in text and "0.30" in text and "PID expert" in text
+    with pytest.raises(ValueError, match="unknown row"):
+        run_table(rows, ["nope"], protocol="paper", seeds=range(1), runs=tmp_path, progress=False)

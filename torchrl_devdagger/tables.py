@@ -18,7 +18,7 @@ from typing import Any
 from torchrl_devdagger.evaluation import EvalStats, summarize
 from torchrl_devdagger.recipe import run_recipe
 
-__all__ = ["Row", "RowResult", "run_row", "run_table", "format_table_markdown", "write_table"]
+__all__ = ["Row", "RowResult", "run_row", "run_table", "format_table_markdown", "write_table", "table_cli"]
 
 CONF = Path(__file__).resolve().parent.parent / "recipes" / "conf"
 CALIBRATION_FIELDS = ("spearman_std_error", "auroc_far_near", "coverage_1sigma", "coverage_2sigma")
@@ -151,3 +151,35 @@ def write_table(results: Sequence[RowResult], text: str, out: str | Path) -> Non
 
 def today() -> str:
     return date.today().isoformat()
+
+
+def table_cli(rows: Mapping[str, Row], *, script: str, description: str, default_runs: str, conf: Path, label: str = "") -> None:
+    """The command line of a table script: ``--protocol --seeds --first-seed --rows --runs --device --out``."""
+    import argparse
+    import warnings
+
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--protocol", default="paper", choices=["paper", "standard"])
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--rows", default=",".join(rows), help=f"comma-separated, from: {', '.join(rows)}")
+    parser.add_argument("--runs", default=default_runs)
+    parser.add_argument("--device", default="cpu", help="cpu | cuda: where the novices live")
+    parser.add_argument("--out", default=None, help="also write the markdown table here (and a .json beside it)")
+    args = parser.parse_args()
+    warnings.filterwarnings("ignore")
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    extra = [f"device={args.device}"] if args.device != "cpu" else []
+    names = args.rows.split(",")
+    results = run_table(rows, names, protocol=args.protocol, seeds=seeds, runs=Path(args.runs), extra=extra, conf=conf)
+    command = f"python {script} --protocol {args.protocol} --seeds {args.seeds}"
+    if args.first_seed:
+        command += f" --first-seed {args.first_seed}"
+    if args.rows != ",".join(rows):
+        command += f" --rows {args.rows}"
+    header = (f"{args.protocol} protocol{label}, seeds {seeds.start}-{seeds.stop - 1}, measured {today()} "
+              f"(`{command}`)")
+    text = format_table_markdown(results, header=header, calibration=True)
+    print("\n" + text)
+    if args.out:
+        write_table(results, text, args.out)
