@@ -108,7 +108,7 @@ def test_encoder_fit_schedule_and_mirrored_auxiliary_targets():
     fresh.module.load_state_dict = lambda s: None
     fresh.load_state_dict(state)
     assert fresh._feature_fit_size == 20
-    with pytest.raises(ValueError, match="novice.train_feature"):
+    with pytest.raises(ValueError, match="train_feature"):
         GPLearner(_FakeGP(), train_feature="sometimes")
     with pytest.raises(ValueError, match="feature_growth"):
         GPLearner(_FakeGP(), feature_growth=1.0)
@@ -196,3 +196,13 @@ def test_tables_reuse_finished_runs_and_summarize_them(tmp_path):
     assert "| DevDAgger | 75.0 +-" in text and "0.30" in text and "PID expert" in text
     with pytest.raises(ValueError, match="unknown row"):
         run_table(rows, ["nope"], protocol="paper", seeds=range(1), runs=tmp_path, progress=False)
+
+
+def test_visual_config_errors_name_the_field():
+    from torchrl_devdagger.factories import check_config
+
+    cfg = {"protocol": PAPER, "env": {"from_pixels": True}, "encoder": {"feature_lrr": 1e-3}}
+    with pytest.raises(ValueError, match="feature_lrr"):
+        check_config(cfg)
+    with pytest.raises(ValueError, match="encoder.train_feature"):
+        check_config({**cfg, "encoder": {"train_feature": "often"}})

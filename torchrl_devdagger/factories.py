@@ -115,6 +115,9 @@ ENCODER_FIT_OPTIONS = (
 )
 
 
+ENCODER_FIELDS = ("architecture", "latent_dim", "blocks", "channels", "train_feature", "feature_growth", *ENCODER_FIT_OPTIONS)
+
+
 def make_encoder(cfg: Mapping[str, Any] | None, *, in_channels: int, frame_size: int):
     """The CNN encoder of a visual novice from the ``encoder`` config group."""
     from torchrl_devdagger.modules.encoders import PixelEncoder
@@ -229,7 +232,7 @@ def make_learner(
             fit_options.pop("ssl_weight", None)
         learner_options.update(
             mirror_inputs=flip_width,
-            train_feature=_get(encoder_cfg, "train_feature", "growth"),
+            train_feature=check_choice("encoder.train_feature", _get(encoder_cfg, "train_feature", "growth"), TRAIN_FEATURE_SCHEDULES),
             feature_growth=float(_get(encoder_cfg, "feature_growth", 1.5)),
             feature_fit_options=fit_options,
         )
@@ -363,5 +366,8 @@ def check_config(cfg: Mapping[str, Any]) -> None:
     check_choice("novice.features", _get(novice, "features", "paper"), FEATURES)
     if env_options(cfg.get("env"))["from_pixels"]:
         encoder = cfg.get("encoder") or {}
-        check_choice("novice.train_feature", _get(encoder, "train_feature", "growth"), TRAIN_FEATURE_SCHEDULES)
+        unknown = sorted(set(encoder) - set(ENCODER_FIELDS))
+        if unknown:
+            raise ValueError(f"encoder: unknown field(s) {unknown}; the encoder group takes {', '.join(ENCODER_FIELDS)}.")
+        check_choice("encoder.train_feature", _get(encoder, "train_feature", "growth"), TRAIN_FEATURE_SCHEDULES)
     check_int("seed", cfg.get("seed", 0), minimum=0)

@@ -122,10 +122,10 @@ class GPLearner(NoviceLearner):
         self.condition_online = bool(condition_online)
         self.mirror = bool(mirror)
         self.mirror_inputs = mirror_inputs or negate
-        self.train_feature = check_choice("novice.train_feature", train_feature, TRAIN_FEATURE_SCHEDULES)
+        self.train_feature = check_choice("GPLearner(train_feature)", train_feature, TRAIN_FEATURE_SCHEDULES)
         self.feature_growth = float(feature_growth)
         if not self.feature_growth > 1.0:
-            raise ValueError(f"novice.feature_growth={feature_growth!r}: must be > 1 (the dataset growth between encoder fits).")
+            raise ValueError(f"GPLearner(feature_growth)={feature_growth!r} (encoder.feature_growth): must be > 1 (the dataset growth between encoder fits).")
         self.feature_fit_options = dict(feature_fit_options or {})
         self.aux_key = aux_key
         self.aux_transform = aux_transform

@@ -223,8 +223,8 @@ class DAggerTrainer:
         refit_due = self.result.frames % self.refit_every == 0 or self.result.frames >= self.total_frames
         if refit_due and self._labels_since_refit > 0:
             self._labels_since_refit = 0
-            inputs, labels = self.dataset.inputs_and_labels(self.input_key)
-            fit_info = self.learner.refit(inputs, labels, rows=self.dataset[:])
+            dataset_rows = self.dataset[:]  # one copy of the dataset per refit
+            fit_info = self.learner.refit(dataset_rows.get(self.input_key), dataset_rows.get("label"), rows=dataset_rows)
             self.result.refits += 1
             self.result.refit_seconds += fit_info.get("fit_seconds", 0.0)
             self.result.failed_fits += int(not fit_info.get("fit_ok", 1.0))
