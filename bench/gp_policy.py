@@ -28,6 +28,8 @@ from tensordict import TensorDict
 
 from torchrl_devdagger.modules import GPPolicy
 
+from _timing import median_ms
+
 F64 = torch.float64
 
 
@@ -35,18 +37,6 @@ def expert(X: torch.Tensor) -> torch.Tensor:
     """A smooth deterministic 'expert' R^4 -> R."""
     X = X.to(F64)
     return (torch.sin(1.5 * X[:, 0]) * torch.cos(X[:, 1]) + 0.5 * X[:, 2] - 0.2 * X[:, 3] ** 2).unsqueeze(-1)
-
-
-def median_ms(fn, reps: int, warmup: int = 20) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    times.sort()
-    return 1e3 * times[len(times) // 2]
 
 
 def bench_size(n: int, args) -> dict:

@@ -33,6 +33,8 @@ from tensordict import TensorDict
 
 from torchrl_devdagger.modules import ExactGPPredictor, GPPolicy, PixelEncoder
 
+from _timing import median_ms
+
 
 def moving_squares(n: int, gen: torch.Generator, size: int = 64, sq: int = 8) -> tuple[torch.Tensor, torch.Tensor]:
     """``[n, 6, size, size]`` stacks (previous frame, current frame) of a bright square, and a label ``[n, 1]``."""
@@ -50,18 +52,6 @@ def moving_squares(n: int, gen: torch.Generator, size: int = 64, sq: int = 8) ->
     X = torch.cat([frame(pos - vel), frame(pos)], 1).contiguous()
     Y = (torch.sin(6.28 * pos[:, 0]) + 0.5 * pos[:, 1] + 3.0 * vel[:, 0]).unsqueeze(-1).double()
     return X, Y
-
-
-def median_ms(fn, reps: int, warmup: int = 10) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    times.sort()
-    return 1e3 * times[len(times) // 2]
 
 
 def make_policy(n: int, args, gen: torch.Generator, extra: int = 0) -> tuple[GPPolicy, torch.Tensor, torch.Tensor]:
@@ -105,11 +95,11 @@ def bench_call(args) -> dict:
 
     policy(tds[0])  # builds the cache (already valid after the fit)
     rebuilds = policy.cache_rebuilds
-    step_ms = median_ms(step, args.reps)
+    step_ms = median_ms(step, args.reps, warmup=10)
     assert policy.cache_rebuilds == rebuilds, "the per-step call must not rebuild the cache"
     enc = policy.feature.eval()
     with torch.no_grad():
-        enc_ms = median_ms(lambda: enc(obs_pool[state["i"] % 64].unsqueeze(0)), args.reps)
+        enc_ms = median_ms(lambda: enc(obs_pool[state["i"] % 64].unsqueeze(0)), args.reps, warmup=10)
         encode_all_ms = median_ms(lambda: enc(X[: args.n]), max(3, args.reps // 60), warmup=1)
     policy.feature.train()
     naive_ms = median_ms(lambda: naive_call(policy, obs_pool[0]), max(3, args.reps // 60), warmup=1)
