@@ -400,3 +400,82 @@ def test_deep_kernel_on_cuda():
     assert out["loc"].device.type == "cuda" and torch.isfinite(out["scale"]).all()
     policy.invalidate_cache()
     torch.testing.assert_close(policy(TensorDict(pixels=X[:3].cuda(), batch_size=[3]))["loc"], out["loc"])
+
+
+# --------------------------------------------------------------------------------------- subset-of-data MLL
+def _record_mll_sizes(monkeypatch) -> list[int]:
+    sizes: list[int] = []
+    real = dk.exact_marginal_log_likelihood
+
+    def spy(model, inputs, targets, **kwargs):
+        sizes.append(int(inputs.shape[0]))
+        return real(model, inputs, targets, **kwargs)
+
+    monkeypatch.setattr(dk, "exact_marginal_log_likelihood", spy)
+    return sizes
+
+
+def test_subset_rows_contain_the_batch_and_no_repeats():
+    gen = torch.Generator().manual_seed(0)
+    batch = torch.tensor([7, 3, 11])
+    rows = dk._subset_rows(20, 8, batch, gen)
+    assert rows.shape == (8,) and torch.equal(rows[:3], batch) and rows.unique().numel() == 8
+    assert dk._subset_rows(20, 2, batch, gen).tolist() == [7, 3, 11]  # a larger batch is kept whole
+    full = dk._subset_rows(20, 8, None, gen)
+    assert full.shape == (8,) and full.unique().numel() == 8 and int(full.max()) < 20
+
+
+def test_mll_subset_joint_loop_lowers_the_loss(monkeypatch):
+    policy, X, pos, gen = _policy(n=64)
+    gp_only = policy.fit()
+    assert gp_only.success
+    sizes = _record_mll_sizes(monkeypatch)
+    result = policy.fit(train_feature=True, max_iterations=40, batch_size=8, mll_subset=24, seed=0)
+    assert result.success, result.message
+    assert sizes and set(sizes) == {24}  # every joint step: the batch of 8 plus 16 stale latents
+    assert len(sizes) == result.iterations
+    assert "MLL of 24 of 64 latents per step" in result.message
+    assert result.best_loss < result.initial_loss
+    assert result.loss < gp_only.loss - 0.3, (gp_only.loss, result.loss)
+    assert result.subset_size is None  # the policy has no fit_subset: the GP-only fit used all 64
+    assert policy._predictor.n == 64
+
+
+def test_policy_fit_subset_governs_the_joint_loop_and_final_fit(monkeypatch, tmp_path):
+    gen = torch.Generator().manual_seed(0)
+    X, pos, _ = _squares(48, gen)
+    enc = PixelEncoder(4, image_size=S, blocks=2)
+    policy = GPPolicy(4, feature=enc, capacity=64, fit_subset=20)
+    policy.set_data(X, _label(pos))
+    sizes = _record_mll_sizes(monkeypatch)
+    result = policy.fit(train_feature=True, max_iterations=8, batch_size=None, seed=1)
+    assert result.success, result.message
+    assert set(sizes) == {20}  # full batch: a random 20 of the 48 encoded latents per step
+    assert result.subset_size == 20 and "subset of 20 of 48" in result.message
+    path = tmp_path / "visual.pt"
+    policy.save(path)
+    loaded = GPPolicy.load(path)
+    assert loaded.fit_subset == 20
+    for a, b in zip(policy.predict(X[:5]), loaded.predict(X[:5])):
+        torch.testing.assert_close(a, b)
+
+
+def test_mll_subset_of_at_least_n_is_identical_to_none():
+    states = []
+    for kwargs in ({}, {"mll_subset": 40}, {"mll_subset": 100}):
+        torch.manual_seed(3)
+        policy, X, pos, gen = _policy(n=40)
+        res = policy.fit(train_feature=True, max_iterations=8, batch_size=16, seed=7, **kwargs)
+        assert res.success, res.message
+        states.append((res.history, _snapshot(policy)))
+    for history, snap in states[1:]:
+        assert history == states[0][0]
+        for k, v in snap.items():
+            assert torch.equal(v, states[0][1][k]), k
+
+
+def test_mll_subset_is_validated():
+    with pytest.raises(ValueError, match="mll_subset"):
+        DeepKernelFit(mll_subset=1)
+    with pytest.raises(ValueError, match="mll_subset"):
+        DeepKernelFit(mll_subset=2.5)

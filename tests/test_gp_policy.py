@@ -838,3 +838,101 @@ def test_linear_mean_without_bias_passes_through_the_origin():
 def test_normalization_options_are_checked(kwargs, match):
     with pytest.raises(ValueError, match=match):
         GPPolicy(2, **kwargs)
+
+
+# --------------------------------------------------------------------------------------- subset-of-data fits
+def _subset_problem(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    X = torch.rand(n, 2, generator=gen) * 2 - 1
+    Y = torch.sin(3 * X[:, :1]) + torch.cos(2 * X[:, 1:]) + 0.1 * torch.randn(n, 1, generator=gen)
+    return X, Y.to(F64)
+
+
+def test_fit_subset_of_at_least_n_is_identical_to_none():
+    X, Y = _subset_problem(60)
+    policies = [GPPolicy(2, capacity=80, fit_subset=s) for s in (None, 60, 75)]
+    results = []
+    for p in policies:
+        p.set_data(X, Y)
+        results.append(p.fit())
+        p.extend(X[:5] + 0.01, Y[:5])  # 65 points: still <= 75, but > 60
+    assert all(r.success and r.subset_size is None for r in results)
+    assert results[0].loss == results[1].loss == results[2].loss
+    ref = policies[0].state_dict()
+    for p in policies[1:]:
+        for k, v in p.state_dict().items():
+            assert torch.equal(v, ref[k]), k
+    assert policies[2].fit_subset_indices() is None and policies[1].fit_subset_indices().numel() == 60
+    assert policies[1].fit().subset_size == 60 and policies[2].fit().subset_size is None
+
+
+def test_fit_subset_hyperparameters_close_to_full_fit_and_predictions_use_all_points():
+    X, Y = _subset_problem(1200)
+    full = GPPolicy(2, capacity=1200)
+    sub = GPPolicy(2, capacity=1200, fit_subset=400)
+    for p in (full, sub):
+        p.set_data(X, Y)
+    res_full, res_sub = full.fit(), sub.fit()
+    assert res_full.success and res_sub.success, (res_full.message, res_sub.message)
+    assert res_full.subset_size is None and res_sub.subset_size == 400 and res_sub.n_data == 1200
+    assert "subset of 400 of 1200" in res_sub.message
+    ratio_ls = sub.lengthscale / full.lengthscale
+    ratio_noise = sub.noise / full.noise
+    assert ((ratio_ls > 1 / 1.5) & (ratio_ls < 1.5)).all(), (sub.lengthscale, full.lengthscale)
+    assert ((ratio_noise > 1 / 1.5) & (ratio_noise < 1.5)).all(), (sub.noise, full.noise)
+    assert 0.005 < float(sub.noise) < 0.02  # the true noise variance is 0.01
+    # the posterior is exact on all 1200 points at the fitted hyperparameters
+    rows = sub.fit_subset_indices(1200)  # num_fits moved on: a new draw; take rows outside the fitted one
+    xt = torch.cat([X[:20].to(F64), torch.rand(10, 2, dtype=F64) * 2 - 1])
+    loc, scale, latent = sub.predict(xt)
+    ref_loc, ref_scale, ref_latent = _gpytorch_reference(sub, xt)
+    torch.testing.assert_close(loc, ref_loc, atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(scale, ref_scale, atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(latent, ref_latent, atol=1e-6, rtol=1e-6)
+    assert sub._predictor.n == 1200
+    assert rows is not None and not torch.equal(rows, torch.arange(400))
+    # ... and not the posterior of a subset: conditioning on 400 points predicts the training points worse
+    small = GPPolicy(2, capacity=1200)
+    small.set_data(X[:400], Y[:400])
+    small.load_state_dict({k: v for k, v in sub.state_dict().items() if k.startswith("gp.") or k.endswith(("_mean", "_std"))}, strict=False)
+    err_all = (sub.predict(X[400:])[0] - Y[400:]).square().mean()
+    err_small = (small.predict(X[400:])[0] - Y[400:]).square().mean()
+    assert err_all < 0.9 * err_small
+
+
+def test_fit_subset_draw_is_deterministic_and_survives_state_dict_and_save(tmp_path):
+    X, Y = _subset_problem(300)
+
+    def make():
+        p = GPPolicy(2, capacity=320, fit_subset=64)
+        p.set_data(X, Y)
+        return p
+
+    a, b = make(), make()
+    first = a.fit_subset_indices()
+    assert first.shape == (64,) and first.unique().numel() == 64 and torch.equal(first, b.fit_subset_indices())
+    assert a.fit().success and b.fit().success
+    for k, v in a.state_dict().items():
+        assert torch.equal(v, b.state_dict()[k]), k
+    assert not torch.equal(a.fit_subset_indices(), first)  # the next fit draws another subset
+    # resume: a fresh module loaded from the state_dict (or the file) draws what the original draws next
+    fresh = GPPolicy(2, capacity=320, fit_subset=64)
+    fresh.load_state_dict(a.state_dict())
+    path = tmp_path / "novice.pt"
+    a.save(path)
+    loaded = GPPolicy.load(path)
+    assert loaded.fit_subset == 64 and loaded.config()["fit_subset"] == 64
+    expected = a.fit_subset_indices()
+    for p in (a, fresh, loaded):
+        assert torch.equal(p.fit_subset_indices(), expected)
+        p.extend(X[:10] * 0.5, Y[:10])
+        assert p.fit().success
+    for p in (fresh, loaded):
+        for k, v in a.state_dict().items():
+            assert torch.equal(p.state_dict()[k], v), k
+
+
+@pytest.mark.parametrize("value", [1, 0, -5, 2.5, True, "100"])
+def test_fit_subset_is_validated(value):
+    with pytest.raises(ValueError, match="fit_subset"):
+        GPPolicy(2, fit_subset=value)

@@ -12,6 +12,7 @@ from typing import Any
 from torchrl_devdagger._validation import check_choice, check_int, check_positive, check_probability
 from torchrl_devdagger.dagger import (
     GATES,
+    EnsembleLearner,
     ExpertQueryTransform,
     GPLearner,
     LabelledReplayBuffer,
@@ -162,7 +163,11 @@ def _gp_options(cfg: Mapping[str, Any]) -> dict[str, Any]:
         fit_iterations=check_int("novice.fit_iterations", _get(cfg, "fit_iterations", 100), minimum=1),
         warm_fit_iterations=check_int("novice.warm_fit_iterations", _get(cfg, "warm_fit_iterations", 5), minimum=1),
         noise_lower_bound=check_positive("novice.noise_lower_bound", _get(cfg, "noise_lower_bound", 1e-4)),
+        fit_subset=None if _get(cfg, "fit_subset") is None else check_int("novice.fit_subset", _get(cfg, "fit_subset"), minimum=16),
     )
+
+
+NOVICE_KINDS = ("gp", "mlp", "ensemble")
 
 
 def make_learner(
@@ -172,8 +177,13 @@ def make_learner(
     device=None,
     env_cfg: Mapping[str, Any] | None = None,
     encoder_cfg: Mapping[str, Any] | None = None,
+    seed: int = 0,
 ) -> NoviceLearner:
-    """The novice from the ``novice`` config group: ``kind: gp`` or ``kind: mlp``.
+    """The novice from the ``novice`` config group: ``kind: gp``, ``kind: mlp`` or ``kind: ensemble``.
+
+    ``kind: ensemble`` is an EnsembleDAgger-style :class:`~torchrl_devdagger.dagger.EnsembleLearner`
+    (state inputs only); ``seed`` (the run's seed) seeds its initial weights and its bootstrap
+    resamples.
 
     With ``env.from_pixels=true`` (``env_cfg``) the novice reads ``"pixels"``: the GP's feature
     step is the CNN encoder of the ``encoder`` group (trained with the GP, deep kernel learning),
@@ -181,10 +191,12 @@ def make_learner(
     flip of the frames, and ``encoder.state_weight > 0`` adds the auxiliary state head.
     """
     cfg = dict(cfg or {})
-    kind = check_choice("novice.kind", _get(cfg, "kind", "gp"), ("gp", "mlp"))
+    kind = check_choice("novice.kind", _get(cfg, "kind", "gp"), NOVICE_KINDS)
     mapping = "discrete" if discrete else "identity"
     env = env_options(env_cfg)
     pixels = env["from_pixels"]
+    if pixels and kind == "ensemble":
+        raise ValueError(_ENSEMBLE_PIXELS)
     if pixels:
         overrides = cfg.pop("pixels", None) or {}
         cfg.update(overrides)
@@ -205,6 +217,20 @@ def make_learner(
             num_cells=list(_get(cfg, "num_cells", [64, 64])),
             epochs=_get(cfg, "epochs", 300),
             lr=_get(cfg, "lr", 3e-3),
+            action_mapping=mapping,
+            in_key=in_key,
+        )
+    if kind == "ensemble":
+        return EnsembleLearner(
+            input_dim,
+            1,
+            feature=feature,
+            members=check_int("novice.members", _get(cfg, "members", 5), minimum=2),
+            num_cells=list(_get(cfg, "num_cells", [32, 32])),
+            epochs=_get(cfg, "epochs", 200),
+            lr=_get(cfg, "lr", 3e-3),
+            mirror=bool(_get(cfg, "mirror", False)),
+            seed=check_int("seed", seed, minimum=0),
             action_mapping=mapping,
             in_key=in_key,
         )
@@ -244,8 +270,18 @@ def make_learner(
     )
 
 
+_ENSEMBLE_PIXELS = (
+    "novice.kind='ensemble' with env.from_pixels=true is not supported: the ensemble novice takes state "
+    "inputs (\"observation\"); use novice=gp for a visual novice, or env.from_pixels=false."
+)
+
+
 def make_gate_from_config(cfg: Mapping[str, Any], *, seed: int) -> Any:
-    """The gate from the ``gate`` config group (``name`` plus that gate's options)."""
+    """The gate from the ``gate`` config group (``name`` plus that gate's options).
+
+    ``name: quantile`` is a ThriftyDAgger-style :class:`~torchrl_devdagger.dagger.QuantileGate`
+    (``rate``, ``std``, ``window``, ``min_history``).
+    """
     name = check_choice("gate.name", _get(cfg, "name", "uncertainty"), GATES)
     options = {k: v for k, v in dict(cfg).items() if k not in ("name", "warmup_steps") and v is not None}
     if name in ("beta_mixture", "random"):
@@ -359,15 +395,56 @@ def check_config(cfg: Mapping[str, Any]) -> None:
     check_choice("gate.name", _get(gate, "name", "uncertainty"), GATES)
     if _get(gate, "alpha") is not None:
         check_positive("gate.alpha", gate["alpha"])
+    if _get(gate, "name") == "quantile":
+        make_gate_from_config(gate, seed=0)  # checks rate, std, window, min_history, warmup_steps
     check_choice("env.name", _get(cfg.get("env"), "name", "CartPole-v1"), ENV_NAMES)
     check_choice("expert.name", _get(cfg.get("expert"), "name", "pid"), EXPERTS)
     novice = cfg.get("novice", {})
-    check_choice("novice.kind", _get(novice, "kind", "gp"), ("gp", "mlp"))
+    kind = check_choice("novice.kind", _get(novice, "kind", "gp"), NOVICE_KINDS)
     check_choice("novice.features", _get(novice, "features", "paper"), FEATURES)
-    if env_options(cfg.get("env"))["from_pixels"]:
+    pixels = env_options(cfg.get("env"))["from_pixels"]
+    if kind == "ensemble":
+        if pixels:
+            raise ValueError(_ENSEMBLE_PIXELS)
+        check_int("novice.members", _get(novice, "members", 5), minimum=2)
+        check_int("novice.epochs", _get(novice, "epochs", 200), minimum=1)
+        check_positive("novice.lr", _get(novice, "lr", 3e-3))
+        if _get(gate, "name", "uncertainty") == "uncertainty":
+            raise ValueError(
+                "gate.name='uncertainty' with novice.kind='ensemble' is not allowed: the uncertainty gate "
+                "compares the std with a GP's prior std, which the ensemble does not have (it would query "
+                "every step); use gate=quantile (or random, beta_mixture, always, never)."
+            )
+    if pixels:
         encoder = cfg.get("encoder") or {}
         unknown = sorted(set(encoder) - set(ENCODER_FIELDS))
         if unknown:
             raise ValueError(f"encoder: unknown field(s) {unknown}; the encoder group takes {', '.join(ENCODER_FIELDS)}.")
         check_choice("encoder.train_feature", _get(encoder, "train_feature", "growth"), TRAIN_FEATURE_SCHEDULES)
     check_int("seed", cfg.get("seed", 0), minimum=0)
+
+
+EVALUATION_FIELDS = ("baselines", "curve_points", "curve_episodes")
+
+
+def evaluation_options(cfg: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The ``evaluation`` config group, checked: ``baselines``, ``curve_points``, ``curve_episodes``.
+
+    Raises:
+        ValueError: for an unknown field, or a value out of range, naming the field.
+    """
+    cfg = dict(cfg or {})
+    unknown = sorted(set(cfg) - set(EVALUATION_FIELDS))
+    if unknown:
+        raise ValueError(f"evaluation: unknown field(s) {unknown}; the evaluation group takes {', '.join(EVALUATION_FIELDS)}.")
+    baselines = cfg.get("baselines", True)
+    if not isinstance(baselines, bool):
+        raise ValueError(f"evaluation.baselines={baselines!r}: expected true or false.")
+    points = cfg.get("curve_points") or []
+    if not isinstance(points, (list, tuple)):
+        raise ValueError(f"evaluation.curve_points={points!r}: expected a list of fractions in (0, 1], e.g. [0.1, 0.3].")
+    for p in points:
+        if isinstance(p, bool) or not isinstance(p, (int, float)) or not (0.0 < float(p) <= 1.0):
+            raise ValueError(f"evaluation.curve_points: {p!r} is not a fraction in (0, 1] of the collection budget.")
+    episodes = check_int("evaluation.curve_episodes", cfg.get("curve_episodes", 5), minimum=1)
+    return {"baselines": baselines, "curve_points": [float(p) for p in points], "curve_episodes": episodes}

@@ -7,6 +7,7 @@ top to bottom.
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -16,10 +17,12 @@ import torch
 
 from torchrl_devdagger.dagger import DAggerTrainer, GPLearner
 from torchrl_devdagger.evaluation import EvalStats, evaluate_policy
+from torchrl_devdagger.evaluation.curve import LearningCurve, curve_frames
 from torchrl_devdagger.factories import (
     check_config,
     collection_budget,
     env_options,
+    evaluation_options,
     novice_input_key,
     make_dataset,
     make_eval_env_fn,
@@ -58,6 +61,8 @@ def format_table(results: Mapping[str, Any]) -> str:
     """The run's evaluation table as aligned text."""
     rows = [("policy", "balanced duration", "95% CI", "episodes", "expert labels")]
     for name in ("novice", "expert", "random"):
+        if name not in results:
+            continue
         stats = results[name]
         labels = str(results["expert_labels"]) if name == "novice" else "-"
         rows.append(
@@ -128,7 +133,12 @@ def run_diagnostics(cfg, protocol, learner, dataset, run_dir: Path, *, seed: int
         if input_key == "pixels":
             plot_latent_space(gp.transform_inputs(heldout.get("pixels")), heldout.get("observation"), run_dir / "latent_space.png")
         elif train_states is not None:
-            plot_uncertainty_map(gp, run_dir / "uncertainty_map.png", train_states=train_states, train_labels=train_labels, std=gate_std)
+            # the grid spans the held-out states too, beyond the training data
+            held = heldout.get("observation").to(torch.float64)
+            span = {name: (float(torch.cat([held[:, i], train_states[:, i].double()]).min()),
+                           float(torch.cat([held[:, i], train_states[:, i].double()]).max())) for name, i in (("theta", 2), ("theta_dot", 3))}
+            plot_uncertainty_map(gp, run_dir / "uncertainty_map.png", train_states=train_states, train_labels=train_labels, std=gate_std,
+                                 theta_range=span["theta"], theta_dot_range=span["theta_dot"])
     return report
 
 
@@ -139,6 +149,7 @@ def run_recipe(cfg: Mapping[str, Any], run_dir: str | Path, *, resume: bool = Fa
     state dict), the logs and the checkpoints to ``run_dir``, and returns the results.
     """
     check_config(cfg)
+    evaluation = evaluation_options(cfg.get("evaluation"))
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     seed = int(cfg.get("seed", 0))
@@ -157,31 +168,40 @@ def run_recipe(cfg: Mapping[str, Any], run_dir: str | Path, *, resume: bool = Fa
         execute_expert=bool(collector_cfg.get("execute_expert", True)),
         random_action_prob=float(collector_cfg.get("random_action_prob") or 0.0),
     )
-    learner = make_learner(cfg.get("novice", {}), env_cfg=cfg.get("env"), encoder_cfg=cfg.get("encoder"), device=device)
+    learner = make_learner(cfg.get("novice", {}), env_cfg=cfg.get("env"), encoder_cfg=cfg.get("encoder"), device=device, seed=seed)
     pairs_key = getattr(learner, "pairs_key", None)
     dataset = make_dataset(cfg.get("dataset"), input_key=input_key, total_frames=total_frames,
                            extra_keys=(pairs_key,) if pairs_key is not None else ())
     logger = make_logger(cfg.get("logger"), run_dir)
+    make_eval_env = make_eval_env_fn(cfg.get("env"), protocol)
+    seeds = eval_seeds(seed, protocol.eval_episodes)
+    callbacks = []
+    if evaluation["curve_points"]:
+        at = curve_frames(evaluation["curve_points"], total_frames, math.gcd(refit_every, total_frames))
+        curve_seeds = eval_seeds(seed, evaluation["curve_episodes"])
+        callbacks.append(LearningCurve(make_eval_env, curve_seeds, protocol.max_steps, at))
 
     # collect and refit inside TorchRL's collector
     trainer = DAggerTrainer(
         env, learner, dataset,
         total_frames=total_frames, refit_every=refit_every, input_key=input_key,
-        policy_device=device if device != "cpu" else None, logger=logger, run_dir=run_dir, progress=bool(cfg.get("progress", True)), resume=resume,
+        policy_device=device if device != "cpu" else None, logger=logger, run_dir=run_dir, progress=bool(cfg.get("progress", True)), resume=resume, callbacks=callbacks,
     )
     start = time.perf_counter()
     train = trainer.train()
     train_seconds = time.perf_counter() - start
 
     # evaluate novice, expert and random policy on the same, disjoint seeds
-    make_eval_env = make_eval_env_fn(cfg.get("env"), protocol)
-    seeds = eval_seeds(seed, protocol.eval_episodes)
     stats: dict[str, EvalStats] = {
         "novice": evaluate_policy(learner.policy, make_eval_env, seeds, protocol.max_steps),
     }
-    eval_expert = make_expert_from_config(cfg.get("expert"))
-    stats["expert"] = evaluate_policy(eval_expert, make_eval_env, seeds, protocol.max_steps, reset_policy=eval_expert.reset)
-    stats["random"] = evaluate_policy(None, make_eval_env, seeds, protocol.max_steps)
+    if evaluation["baselines"]:
+        eval_expert = make_expert_from_config(cfg.get("expert"))
+        stats["expert"] = evaluate_policy(eval_expert, make_eval_env, seeds, protocol.max_steps, reset_policy=eval_expert.reset)
+        stats["random"] = evaluate_policy(None, make_eval_env, seeds, protocol.max_steps)
+    final = {"frames": train.frames, "expert_labels": train.expert_labels,
+             "mean_balanced_duration": stats["novice"].mean_balanced_duration, "ci95": stats["novice"].ci95,
+             "episodes": len(stats["novice"].episode_lengths)}
 
     results = {
         "protocol": protocol.name,
@@ -199,11 +219,14 @@ def run_recipe(cfg: Mapping[str, Any], run_dir: str | Path, *, resume: bool = Fa
             "refit_seconds": train.refit_seconds,
             "wall_seconds": train_seconds,
             "query_rate": train.expert_labels / max(train.frames, 1),
+            "warmup_steps": int((cfg.get("gate") or {}).get("warmup_steps") or 0),
             "episode_lengths": train.episode_lengths,
             "thresholds": train.thresholds,
             "labels_per_batch": train.labels_per_batch,
         },
+        "curve": [*train.curve, final],
         "eval_seeds": seeds,
+        "config": dict(cfg),
     }
     if isinstance(learner, GPLearner):
         results["calibration"] = run_diagnostics(cfg, protocol, learner, dataset, run_dir, seed=seed)

@@ -25,6 +25,10 @@ collector:
 dataset:
   max_size: null           # null: collector.total_frames rows (a run cannot take more labels)
   label_mode: expert       # expert | expert_and_novice (the authors' self-labelling, for faithfulness runs)
+evaluation:
+  baselines: true          # also evaluate the PID expert and a random policy on the same evaluation seeds
+  curve_points: []         # learning curve: evaluate the novice at these fractions of the collection budget, e.g. [0.1, 0.3]
+  curve_episodes: 5        # episodes per curve point (the first of the run's evaluation seeds)
 diagnostics:
   episodes: 10             # held-out episodes for the calibration figures in results.json (0: none)
   random_action_prob: 0.2  # held-out behaviour: the expert, with this much uniform random action

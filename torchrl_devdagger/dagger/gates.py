@@ -23,6 +23,7 @@ __all__ = [
     "Gate",
     "GateDecision",
     "NeverQuery",
+    "QuantileGate",
     "RandomGate",
     "UncertaintyGate",
     "WarmupGate",
@@ -255,17 +256,107 @@ class RandomGate(_RandomGate):
         return GateDecision(query, query, self._no_threshold(tensordict))
 
 
+class QuantileGate(Gate):
+    """ThriftyDAgger-style budgeted gate: query iff the std is in the top ``rate`` of the recent stds.
+
+    The threshold is the running ``1 - rate`` quantile of the novice's std over the last
+    ``window`` gate calls (the values of all envs of each call, the current call included), so
+    the query rate tracks the target ``rate`` whatever the std's units and however they drift
+    as the novice learns (Hoque et al., 2021, ThriftyDAgger, calibrate their novelty threshold
+    the same way). A step queries (and the expert acts) iff its std is ``>=`` the threshold: ties
+    at the top (e.g. a novice still at its prior, with one std everywhere) query.
+
+    The std entry is picked by ``std`` as in :class:`UncertaintyGate` (``"predictive"``: ``"scale"``;
+    ``"latent"``: ``"latent_scale"``); with several action dims, an env's value is its largest
+    std. Until ``min_history`` finite values have been seen, every step queries (and the reported
+    threshold is ``nan``). A call whose std entry is missing (no novice ran) queries and adds
+    nothing to the history; a non-finite std queries and is left out of the history. The history
+    is a preallocated ``[window, num_envs]`` ring buffer; a change of the number of envs starts a
+    new one. It and the call count are checkpointed by :meth:`state_dict`.
+
+    Args:
+        rate (float): target query rate, in ``(0, 1]`` (named as :class:`RandomGate`'s, so a table
+            can copy DevDAgger's measured rate into either).
+        std (str): ``"predictive"`` or ``"latent"``. Defaults to ``"predictive"``.
+        window (int): gate calls in the history, >= 1. Defaults to ``200``.
+        min_history (int): finite values needed before the quantile decides, in
+            ``[1, window]``. Defaults to ``10``.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> gate = QuantileGate(rate=0.1, window=100, min_history=10)
+        >>> for value in torch.linspace(0.0, 1.0, 100):
+        ...     decision = gate.decide(TensorDict(scale=value.reshape(1, 1), batch_size=[1]))
+        >>> round(decision.threshold.item(), 2)  # the 0.9 quantile of the last 100 stds
+        0.9
+        >>> gate.decide(TensorDict(scale=torch.tensor([[0.5]]), batch_size=[1])).query
+        tensor([False])
+        >>> gate.decide(TensorDict(scale=torch.tensor([[0.99]]), batch_size=[1])).query
+        tensor([True])
+    """
+
+    def __init__(self, rate: float, std: str = "predictive", window: int = 200, min_history: int = 10):
+        self.rate = check_probability("gate.rate", rate)
+        if self.rate == 0:
+            raise ValueError("gate.rate=0 is not allowed: it must be in (0, 1] (NeverQuery never asks).")
+        self.std = check_choice("gate.std", std, ("predictive", "latent"))
+        self.std_key: NestedKey = "scale" if self.std == "predictive" else "latent_scale"
+        self.window = check_int("gate.window", window, minimum=1)
+        self.min_history = check_int("gate.min_history", min_history, minimum=1)
+        if self.min_history > self.window:
+            raise ValueError(
+                f"gate.min_history={min_history!r} is not allowed: it must be <= gate.window={window!r} "
+                "(the history holds at least one value per call)."
+            )
+        self.history: torch.Tensor | None = None  # [window, num_envs], nan where empty or non-finite
+        self.count = 0  # calls written to the history
+
+    def _history_for(self, values: torch.Tensor) -> torch.Tensor:
+        history = self.history
+        if history is None or history.shape[1] != values.numel() or history.device != values.device:
+            history = torch.full((self.window, values.numel()), math.nan, dtype=torch.float64, device=values.device)
+            self.history, self.count = history, 0
+        return history
+
+    def decide(self, tensordict: TensorDictBase) -> GateDecision:
+        std = tensordict.get(self.std_key, None)
+        if std is None:
+            query = self._constant(tensordict, True)
+            return GateDecision(query, query, self._no_threshold(tensordict))
+        # One value per env: any action dim over the threshold queries.
+        values = std.reshape(*tensordict.batch_size, -1).amax(-1).to(torch.float64)
+        finite = torch.isfinite(values)
+        history = self._history_for(values)
+        history[self.count % self.window] = torch.where(finite, values, math.nan).reshape(-1)
+        self.count += 1
+        if int(torch.isfinite(history).sum()) < self.min_history:
+            query = self._constant(tensordict, True)
+            return GateDecision(query, query, self._no_threshold(tensordict))
+        threshold = torch.nanquantile(history, 1.0 - self.rate)
+        query = ~finite | (values >= threshold)
+        return GateDecision(query, query, threshold.to(torch.get_default_dtype()).expand(tensordict.batch_size))
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"history": None if self.history is None else self.history.clone(), "count": self.count}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        history = state["history"]
+        self.history = None if history is None else history.clone().to(torch.float64)
+        self.count = int(state["count"])
+
+
 GATES = {
     "uncertainty": UncertaintyGate,
     "always": AlwaysQuery,
     "never": NeverQuery,
     "beta_mixture": BetaMixtureGate,
     "random": RandomGate,
+    "quantile": QuantileGate,
 }
 
 
 def make_gate(name: str, **kwargs: Any) -> Gate:
-    """Builds a gate by name: ``uncertainty``, ``always``, ``never``, ``beta_mixture``, ``random``."""
+    """Builds a gate by name: ``uncertainty``, ``always``, ``never``, ``beta_mixture``, ``random``, ``quantile``."""
     cls = GATES[check_choice("gate.name", name, GATES)]
     try:
         return cls(**kwargs)

@@ -1,4 +1,4 @@
-"""Novice learners: what the DAgger trainer refits after each batch, GP or MLP."""
+"""Novice learners: what the DAgger trainer refits after each batch, GP, MLP or MLP ensemble."""
 from __future__ import annotations
 
 import time
@@ -13,8 +13,18 @@ from torchrl.modules import MLP
 from torchrl.objectives import BCLoss
 
 from torchrl_devdagger._validation import check_choice, check_int, check_positive
+from torchrl_devdagger.modules.ensemble import MLPEnsemble
 
-__all__ = ["NoviceLearner", "GPLearner", "MLPLearner", "ActionFromLoc", "negate", "flip_width", "TRAIN_FEATURE_SCHEDULES"]
+__all__ = [
+    "NoviceLearner",
+    "GPLearner",
+    "MLPLearner",
+    "EnsembleLearner",
+    "ActionFromLoc",
+    "negate",
+    "flip_width",
+    "TRAIN_FEATURE_SCHEDULES",
+]
 
 
 class NoviceLearner:
@@ -177,11 +187,25 @@ class GPLearner(NoviceLearner):
         info.update({"fit_seconds": time.perf_counter() - start, "fit_ok": float(ok)})
         return info
 
+    # The GP's training buffers have a fixed capacity (for weight sync); a checkpoint keeps only
+    # their filled rows (a visual novice's 2000-frame buffer is 200 MB, mostly empty early on).
+    _DATA_BUFFERS = ("train_inputs", "train_targets")
+
     def state_dict(self) -> dict[str, Any]:
-        return {"module": self.module.state_dict(), "feature_fit_size": self._feature_fit_size}
+        n = self.module.n_data
+        module = {k: v[:n].clone() if k in self._DATA_BUFFERS else v for k, v in self.module.state_dict().items()}
+        return {"module": module, "data_rows": n, "feature_fit_size": self._feature_fit_size}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.module.load_state_dict(state["module"])
+        module = dict(state["module"])
+        if "data_rows" in state:
+            n = int(state["data_rows"])
+            for key in self._DATA_BUFFERS:
+                rows = module[key]
+                full = torch.zeros((self.module.capacity, *rows.shape[1:]), dtype=rows.dtype, device=rows.device)
+                full[:n] = rows[:n]
+                module[key] = full
+        self.module.load_state_dict(module)
         self._feature_fit_size = int(state.get("feature_fit_size", 0))
 
 
@@ -284,3 +308,137 @@ class MLPLearner(NoviceLearner):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.module.load_state_dict(state["module"])
         self.optimizer.load_state_dict(state["optimizer"])
+
+
+class _EnsemblePredictor(nn.Module):
+    """An :class:`MLPEnsemble` on standardized labels -> ``(mean, std, std)`` in command units."""
+
+    def __init__(self, ensemble: MLPEnsemble, rescale: _Rescale):
+        super().__init__()
+        self.ensemble = ensemble
+        self.rescale = rescale
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        mean, std = self.ensemble.mean_and_std(x)
+        std = std * self.rescale.std
+        return torch.addcmul(self.rescale.mean, mean, self.rescale.std), std, std.clone()
+
+
+class EnsembleLearner(NoviceLearner):
+    """An EnsembleDAgger-style novice: ``members`` small MLPs; it acts with their mean, its std is their spread.
+
+    The novice is an :class:`~torchrl_devdagger.modules.MLPEnsemble`. Each refit trains every
+    member, from its current weights, on its own bootstrap resample of the whole dataset (drawn
+    from the learner's seeded generator, checkpointed with it), ``epochs`` full-batch Adam steps
+    on the MSE to the standardized labels (the labels' mean and std fixed at each refit, as
+    :class:`MLPLearner` does). The members' losses are summed, so each member follows the Adam
+    steps it would follow alone. Between refits the novice does not change (:meth:`condition`
+    does nothing).
+
+    The collector's policy reads ``in_key`` and writes ``"loc"`` (the members' mean command, in
+    command units), ``"scale"`` and ``"latent_scale"`` (both the sample std across members, in
+    command units) and ``"action"``. It writes no prior std, so it pairs with gates that need
+    none (:class:`~torchrl_devdagger.dagger.QuantileGate`), not with
+    :class:`~torchrl_devdagger.dagger.UncertaintyGate`.
+
+    ``mirror=True`` also trains each member on the mirror image ``(mirror_inputs(x), -u)`` of each
+    row of its resample, as :class:`GPLearner`'s option does (the expert is odd in the state): no
+    expert query, and the dataset holds the expert's labels only.
+
+    Args:
+        input_dim (int): input size of the members (the feature step's output size if there is one).
+        action_dim (int): command size.
+        feature (nn.Module, optional): fixed feature step before the members (e.g. ``FeatureScaling``).
+        members (int): number of MLPs, >= 2.
+        num_cells (sequence of int): hidden sizes of each member.
+        epochs (int), lr (float): optimisation of each refit.
+        mirror (bool): also train on the mirror image of each label.
+        mirror_inputs (callable, optional): the mirror of the inputs (default :func:`negate`).
+        seed (int): seed of the generator of the initial weights and the bootstrap resamples.
+        action_mapping (str): ``"discrete"`` or ``"identity"``.
+        in_key (NestedKey): observation entry.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from torchrl_devdagger.modules import FeatureScaling
+        >>> learner = EnsembleLearner(2, 1, feature=FeatureScaling([2, 3], [100.0, 10.0]), epochs=50, mirror=True)
+        >>> x = torch.randn(40, 4) * 0.05
+        >>> info = learner.refit(x, 10 * x[:, 2:3])
+        >>> out = learner.policy(TensorDict(observation=torch.zeros(4), batch_size=[]))
+        >>> sorted(k for k in out.keys() if k != "observation")
+        ['action', 'latent_scale', 'loc', 'scale']
+    """
+
+    def __init__(
+        self,
+        input_dim: int,
+        action_dim: int = 1,
+        *,
+        feature: nn.Module | None = None,
+        members: int = 5,
+        num_cells=(32, 32),
+        epochs: int = 200,
+        lr: float = 3e-3,
+        mirror: bool = False,
+        mirror_inputs=None,
+        seed: int = 0,
+        action_mapping: str = "discrete",
+        in_key: NestedKey = "observation",
+    ):
+        self.epochs = check_int("novice.epochs", epochs, minimum=1)
+        self.lr = check_positive("novice.lr", lr)
+        self.seed = check_int("seed", seed, minimum=0)
+        self.mirror = bool(mirror)
+        self.mirror_inputs = mirror_inputs or negate
+        self.generator = torch.Generator().manual_seed(self.seed)
+        self.ensemble = MLPEnsemble(input_dim, action_dim, members, num_cells, feature, generator=self.generator)
+        self.rescale = _Rescale(action_dim)
+        self.module = _EnsemblePredictor(self.ensemble, self.rescale)
+        self.in_key = in_key
+        self.policy = TensorDictSequential(
+            TensorDictModule(self.module, in_keys=[in_key], out_keys=["loc", "scale", "latent_scale"]),
+            ActionFromLoc(action_mapping),
+        )
+        self.optimizer = torch.optim.Adam(self.ensemble.parameters(), lr=self.lr)
+
+    @property
+    def members(self) -> int:
+        return self.ensemble.members
+
+    def refit(self, inputs: torch.Tensor, labels: torch.Tensor, rows=None) -> dict[str, Any]:
+        start = time.perf_counter()
+        n = inputs.shape[0]
+        labels = labels.to(torch.float32).reshape(n, -1)
+        # One bootstrap resample of the dataset per member: [members, n].
+        index = torch.randint(n, (self.members, n), generator=self.generator).to(inputs.device)
+        x, y = inputs[index], labels[index]
+        if self.mirror:
+            x, y = torch.cat([x, self.mirror_inputs(x)], 1), torch.cat([y, -y], 1)
+            self.rescale.fit(torch.cat([labels, -labels]))
+        else:
+            self.rescale.fit(labels)
+        target = self.rescale.standardize(y)
+        for _ in range(self.epochs):
+            # Summed over members: member m's gradient is that of its own mean squared error.
+            per_member = (self.ensemble.forward_members(x) - target).pow(2).mean((1, 2))
+            loss = per_member.sum()
+            self.optimizer.zero_grad()
+            loss.backward()
+            self.optimizer.step()
+        return {
+            "fit_seconds": time.perf_counter() - start,
+            "fit_ok": float(torch.isfinite(per_member.detach()).all()),
+            "fit_loss": float(per_member.detach().mean()),
+        }
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "module": self.module.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.module.load_state_dict(state["module"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"])

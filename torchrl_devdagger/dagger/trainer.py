@@ -6,6 +6,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
@@ -61,6 +62,7 @@ class TrainResult:
     thresholds: list[float] = field(default_factory=list)
     query_rates: list[float] = field(default_factory=list)
     labels_per_batch: list[int] = field(default_factory=list)
+    curve: list[dict[str, float]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -96,6 +98,11 @@ class DAggerTrainer:
         run_dir (str or Path, optional): where checkpoints go; ``None`` writes none.
         progress (bool): show a tqdm progress bar.
         resume (bool): continue from the checkpoint in ``run_dir``.
+        callbacks (sequence of callables, optional): each is called as ``callback(trainer)`` after
+            every batch (after the refit, before the checkpoint), e.g. to evaluate the novice
+            during training; what a callback stores in ``trainer.result.curve`` is checkpointed.
+            A callback must not draw from torch's global RNG (wrap it in
+            ``torch.random.fork_rng()``), or a resumed run would differ from an uninterrupted one.
     """
 
     def __init__(
@@ -112,6 +119,7 @@ class DAggerTrainer:
         run_dir: str | Path | None = None,
         progress: bool = True,
         resume: bool = False,
+        callbacks: Sequence[Callable[["DAggerTrainer"], None]] = (),
     ):
         self.env = env
         self.learner = learner
@@ -123,6 +131,7 @@ class DAggerTrainer:
         self.logger = logger
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.progress = bool(progress)
+        self.callbacks = list(callbacks)
         self.query = find_query_transform(env)
         self.query.on_label = self._on_label
         self.result = TrainResult()
@@ -168,6 +177,8 @@ class DAggerTrainer:
             for data in collector:
                 refitted = self._process_batch(data)
                 self.result.wall_seconds += time.perf_counter() - start
+                for callback in self.callbacks:  # not counted in the training time
+                    callback(self)
                 start = time.perf_counter()
                 finished = self.result.frames >= self.total_frames
                 # Batches without labels change nothing a resume could lose: a resume from the

@@ -14,6 +14,8 @@ from torchrl_devdagger.evaluation.plots import (
     pd_reference_command,
     plot_calibration,
     plot_latent_space,
+    plot_learning_curves,
+    plot_query_rates,
     plot_uncertainty_map,
     project_2d,
 )
@@ -35,6 +37,8 @@ __all__ = [
     "pd_reference_command",
     "plot_calibration",
     "plot_latent_space",
+    "plot_learning_curves",
+    "plot_query_rates",
     "plot_uncertainty_map",
     "project_2d",
     "rankdata",

@@ -7,7 +7,7 @@ function is called (it is an optional dependency: ``pip install torchrl-devdagge
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +15,15 @@ import torch
 
 from torchrl_devdagger._validation import check_int
 
-__all__ = ["pd_reference_command", "plot_calibration", "plot_latent_space", "plot_uncertainty_map", "project_2d"]
+__all__ = [
+    "pd_reference_command",
+    "plot_calibration",
+    "plot_latent_space",
+    "plot_learning_curves",
+    "plot_query_rates",
+    "plot_uncertainty_map",
+    "project_2d",
+]
 
 # Names of the ground-truth state [x, x_dot, theta, theta_dot].
 _STATE_NAMES = ("x", "x_dot", "theta", "theta_dot")
@@ -251,7 +259,11 @@ def plot_uncertainty_map(
         (axes[0, 2], error, "|novice mean - expert|"),
     ):
         im = ax.imshow(values.numpy(), origin="lower", extent=extent, aspect="auto", cmap="viridis")
-        fig.colorbar(im, ax=ax, label=label)
+        bar = fig.colorbar(im, ax=ax, label=label, format="%.3g")
+        bar.ax.yaxis.get_major_formatter().set_useOffset(False)
+        lo, hi = float(values.min()), float(values.max())
+        if hi - lo <= 1e-6 * max(abs(hi), 1e-300):  # flat: say so instead of drawing rounding noise
+            ax.text(0.5, 0.5, f"constant: {hi:.3g}", transform=ax.transAxes, ha="center", color="white", fontsize=11)
         ax.scatter(s[:, 2].numpy(), s[:, 3].numpy(), s=3, c="white", alpha=0.6)
         ax.set_title(label + " on states [0, 0, theta, theta_dot]")
     for ax in axes[0]:
@@ -325,4 +337,96 @@ def plot_calibration(
     ax.set_ylabel("|novice mean - expert|")
     ax.legend(fontsize=8, loc="lower right")
     ax.set_title(title or f"calibration on {sd.numel()} held-out states")
+    return _save(fig, path)
+
+
+def _split_visual(items: Mapping[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+    """``[("state", ...), ("pixels", ...)]``: titles starting with "Visual" go to the pixels group (empty groups dropped)."""
+    groups = {"state": {k: v for k, v in items.items() if not k.lower().startswith("visual")},
+              "pixels": {k: v for k, v in items.items() if k.lower().startswith("visual")}}
+    return [(name, group) for name, group in groups.items() if group]
+
+
+def plot_learning_curves(
+    curves: Mapping[str, Sequence[tuple[float, float]]], path: str | Path, *, title: str = "", reference: Mapping[str, float] | None = None,
+) -> Path:
+    """Balanced duration against expert labels used, one line per method (state and visual panels).
+
+    Args:
+        curves: method title -> points ``(expert labels, balanced duration)`` in training order; a
+            one-point curve (behaviour cloning) is drawn as a marker. Titles starting with
+            ``"Visual"`` go to the right panel.
+        path: the PNG to write.
+        title: the figure title.
+        reference: horizontal lines, e.g. ``{"PID expert": 97.0, "random policy": 20.1}``.
+
+    Examples:
+        >>> plot_learning_curves({"State-based DevDAgger": [(20, 95.0), (21, 98.0)]}, "curves.png")  # doctest: +SKIP
+    """
+    panels = _split_visual(curves)
+    if not panels:
+        raise ValueError("plot_learning_curves: no curves to draw.")
+    fig, axes = _figure(len(panels), 1, (7 * len(panels), 5.5))
+    for ax, (name, group) in zip(axes[0], panels):
+        for label, points in group.items():
+            pts = _finite(f"curve {label!r}", [list(p) for p in points], ndim=2)
+            ax.plot(pts[:, 0].clamp_min(1).numpy(), pts[:, 1].numpy(), marker="o", label=label)
+        for label, value in (reference or {}).items():
+            ax.axhline(float(value), linestyle="--", linewidth=1, color="grey")
+            ax.annotate(label, (0.01, float(value)), xycoords=("axes fraction", "data"), fontsize=8, color="grey",
+                        va="bottom")
+        ax.set_xscale("log")
+        ax.set_xlabel("expert labels used (log scale)")
+        ax.set_ylabel("balanced duration (steps)")
+        ax.set_title(f"{name} novices")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=1)
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
+def plot_query_rates(series: Mapping[str, Mapping[str, Sequence[float]]], path: str | Path, *, title: str = "") -> Path:
+    """Query rate against collection step (left) and the gate's threshold after each refit (right).
+
+    One row of panels for state novices and one for visual ones (titles starting with "Visual").
+
+    Args:
+        series: method title -> ``{"steps": [...], "rate": [...], "threshold": [...]}`` (one value
+            per collector batch; thresholds may be ``nan`` for gates without one).
+        path: the PNG to write.
+        title: the figure title.
+    """
+    rows = _split_visual(series)
+    if not rows:
+        raise ValueError("plot_query_rates: no series to draw.")
+    window = 5  # batches
+    fig, axes = _figure(2, len(rows), (14, 4.8 * len(rows)))
+    for (name, group), (rate_ax, threshold_ax) in zip(rows, axes):
+        for label, s in group.items():
+            steps = _finite(f"{label!r} steps", s["steps"], ndim=1)
+            rate = _finite(f"{label!r} rate", s["rate"], ndim=1)
+            kernel = torch.ones(1, 1, window, dtype=rate.dtype) / window
+            padded = torch.nn.functional.pad(rate.reshape(1, 1, -1), (window - 1, 0), mode="replicate")
+            smooth = torch.nn.functional.conv1d(padded, kernel).reshape(-1)  # trailing mean
+            rate_ax.plot(steps.numpy(), smooth.numpy(), label=label)
+            threshold = torch.as_tensor(list(s["threshold"]), dtype=torch.float64)
+            keep = torch.isfinite(threshold) & (threshold > 0)
+            if bool(keep.any()):
+                threshold_ax.plot(steps[keep].numpy(), threshold[keep].numpy(), label=label)
+        rate_ax.set_xlabel("collection step")
+        rate_ax.set_ylabel(f"query rate (mean over seeds, last {window} batches)")
+        rate_ax.set_ylim(-0.02, 1.02)
+        rate_ax.set_title(f"{name} novices: query rate")
+        rate_ax.grid(alpha=0.3)
+        rate_ax.legend(fontsize=7, loc="upper right")
+        threshold_ax.set_xlabel("collection step")
+        threshold_ax.set_ylabel("threshold in force (std, command units)")
+        threshold_ax.set_title(f"{name} novices: the gate's threshold (gates with one)")
+        threshold_ax.grid(alpha=0.3, which="both")
+        if threshold_ax.lines:
+            threshold_ax.set_yscale("log")
+            threshold_ax.legend(fontsize=7, loc="upper right")
+    if title:
+        fig.suptitle(title)
     return _save(fig, path)

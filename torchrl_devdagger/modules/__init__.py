@@ -1,5 +1,6 @@
-"""TensorDict modules of torchrl-devdagger: the Gaussian-process novice, its feature steps and pixel encoders."""
+"""TensorDict modules of torchrl-devdagger: the Gaussian-process novice, its feature steps, pixel encoders and an MLP ensemble."""
 from torchrl_devdagger.modules._exact_predictor import ExactGPPredictor
+from torchrl_devdagger.modules.ensemble import MLPEnsemble
 from torchrl_devdagger.modules.features import FeatureScaling
 from torchrl_devdagger.modules.gp_model import (
     BatchIndependentExactGP,
@@ -18,6 +19,7 @@ from torchrl_devdagger.modules.deep_kernel import (
 __all__ = [
     "GPPolicy",
     "FeatureScaling",
+    "MLPEnsemble",
     "FitResult",
     "GPFitWarning",
     "ExactGPPredictor",

@@ -11,7 +11,8 @@ The procedure (one call):
 0. **GP start**: GP outputs collapsed where the features get no gradient (outputscale below 1e-3
    of the noise, or a constant kernel) restart from the constructor's initial hyperparameters; the
    latents of all points are computed (train mode, in batches) and the GP hyperparameters are
-   fitted to them by L-BFGS (``gp_iterations``), unless that fit collapses onto noise (a random
+   fitted to them by L-BFGS (``gp_iterations``; on a random subset of the joint loop's
+   ``mll_subset`` points when that is below ``n``), unless that fit collapses onto noise (a random
    encoder's latents explain nothing), in which case the joint loop starts from the values before.
 1. **Joint loop** (encoder in train mode, batch norm on batch statistics). Each step encodes a
    mini-batch of ``batch_size`` training observations *with graph* and puts their latents into a
@@ -24,7 +25,10 @@ The procedure (one call):
    the staleness of the other latents. ``batch_size=None`` makes every step full-batch (exact
    gradient, every step encodes all ``n`` images). Mini-batching exists because a forward+backward
    through the paper's encoder costs ~1.8 ms per 6x64x64 image on one CPU core: 100 full-batch
-   steps at ``n = 600`` would take about two minutes.
+   steps at ``n = 600`` would take about two minutes. With ``mll_subset`` (or the policy's
+   ``fit_subset``) below ``n``, the MLL of each step is that of a random subset of the latents that
+   always contains the step's batch (subset of data, ``O(s^3)`` instead of ``O(n^3)`` per step; see
+   :class:`DeepKernelFit`); the standardization statistics stay those of all ``n`` latents.
    Auxiliary losses are added per step: the state regression on the batch, the contrastive loss on a
    batch of unlabelled pairs. AdamW has two parameter groups (``feature_lr`` with optional decoupled
    weight decay for the encoder, ``gp_lr`` for the GP's raw hyperparameters), with a linear
@@ -39,7 +43,7 @@ The procedure (one call):
    once; the policy's input standardization statistics are set from them (respecting
    ``input_normalization``) and the target statistics from the targets.
 4. **GP-only fit**: ``gp_iterations`` L-BFGS iterations of the exact MLL (the plain
-   ``GPPolicy.fit()`` path) on those cached eval-mode latents, so that the GP used for prediction is
+   ``GPPolicy.fit()`` path, including its ``fit_subset``) on those cached eval-mode latents, so that the GP used for prediction is
    the optimum for the encoder as it is used for prediction (train-mode and eval-mode latents differ
    slightly, by the batch statistics).
 5. The prediction cache is built from the same latents (they equal a recomputation in eval mode).
@@ -78,7 +82,8 @@ class DeepKernelFit:
             on 2 CPU cores; refits in a DAgger loop warm-start from the previous weights, so the
             training accumulates over refits).
         batch_size (int or None): training observations encoded (with graph) per step; the MLL is
-            always over all ``n`` latents, the others from the last epoch (see the module docstring).
+            over all ``n`` latents (or ``mll_subset`` of them), the others from the last epoch (see the
+            module docstring).
             ``None``: full batch, every step encodes all ``n``. Defaults to 32: the encoder's share of a
             step is then ~50-60 ms on one CPU core for 6x64x64 stacks whatever ``n`` (plus the
             ``O(n^3)`` MLL, ~5 ms at n = 300, ~60-90 ms at n = 1000), so a refit takes seconds (see
@@ -107,9 +112,26 @@ class DeepKernelFit:
             distance of standardized latents divided by it). Defaults to 1.0.
         eval_batch_size (int): chunk size of the no-grad passes (initial latent table, batch-norm
             statistics, eval-mode latents). Up to this many points the batch-norm statistics take one
-            pass; above, an exact layer-by-layer pass per batch-norm layer. Defaults to 1024.
-        seed (int, optional): seed of the mini-batch order; None draws it from torch's global RNG
-            (reproducible under ``torch.manual_seed``). Defaults to None.
+            pass; above, an exact layer-by-layer pass per batch-norm layer. Defaults to 2048 (a visual run holds up to 2000 frames with their mirrors).
+        seed (int, optional): seed of the mini-batch order (and of the ``mll_subset`` draws); None
+            draws it from torch's global RNG (reproducible under ``torch.manual_seed``). Defaults to None.
+        mll_subset (int, optional): subset-of-data MLL for the joint loop. When set and
+            ``n > mll_subset``, each joint step's ``nll`` is the exact negative MLL per point of
+            ``mll_subset`` latents: the step's mini-batch (encoded with graph) plus points drawn
+            afresh at every step, without replacement, from the others (their stale latents from the
+            table); with ``batch_size=None`` (every step encodes all ``n``) a random ``mll_subset`` of
+            all of them, and when the batch is larger than ``mll_subset`` the batch alone. The latents
+            are standardized with the statistics of all ``n`` before the subset is taken, and the GP
+            pre-fit (step 0) uses one random subset of the same size. None (default) uses the policy's
+            ``fit_subset`` (one setting governs the joint loop and the GP-only fits); both None: all
+            ``n``. Trade-off: a step's MLL costs ``O(mll_subset^3)`` instead of ``O(n^3)`` (at n = 2000
+            the full MLL's backward dominates a step, seconds against ~60 ms for the encoder), but the
+            objective is biased: the evidence of fewer points favours smoother GPs (longer lengthscales,
+            more noise) and the hyperprior weighs ``n / mll_subset`` times more per point; the encoder
+            learns only from the batch's place among the subset. The loss is also noisier from step to
+            step (a new subset each step), which the best-iterate selection and early stopping
+            (``patience``, ``min_delta``) see. The GP used for prediction is refitted at the end
+            (step 4, subject to ``fit_subset``) and predictions use all ``n`` points.
 
     Examples:
         >>> from torchrl_devdagger.modules import DeepKernelFit
@@ -130,8 +152,9 @@ class DeepKernelFit:
     ssl_weight: float = 1.0
     ssl_batch_size: int = 32
     ssl_temperature: float = 1.0
-    eval_batch_size: int = 1024
+    eval_batch_size: int = 2048
     seed: int | None = None
+    mll_subset: int | None = None
 
     def __post_init__(self) -> None:
         self.max_iterations = check_int("DeepKernelFit(max_iterations)", self.max_iterations, minimum=0)
@@ -156,6 +179,8 @@ class DeepKernelFit:
         self.eval_batch_size = check_int("DeepKernelFit(eval_batch_size)", self.eval_batch_size, minimum=1)
         if self.seed is not None:
             self.seed = check_int("DeepKernelFit(seed)", self.seed)
+        if self.mll_subset is not None:
+            self.mll_subset = check_int("DeepKernelFit(mll_subset)", self.mll_subset, minimum=2)
 
     def to_dict(self) -> dict[str, Any]:
         """The options as a plain dict."""
@@ -323,6 +348,24 @@ def _temporal_infonce(za: torch.Tensor, zb: torch.Tensor, temperature: float) ->
     return 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target))
 
 
+def _subset_rows(n: int, size: int, batch: torch.Tensor | None, generator: torch.Generator) -> torch.Tensor:
+    """``size`` random rows of ``n`` (CPU, long): all of ``batch`` first, then others without replacement.
+
+    ``batch=None`` (full batch): a random ``size`` of all ``n``. A batch of ``size`` or more rows is
+    returned as it is.
+    """
+    perm = torch.randperm(n, generator=generator)
+    if batch is None:
+        return perm[:size]
+    batch = batch.cpu()
+    take = size - batch.numel()
+    if take <= 0:
+        return batch
+    free = torch.ones(n, dtype=torch.bool)
+    free[batch] = False
+    return torch.cat([batch, perm[free[perm]][:take]])
+
+
 class _Batches:
     """Mini-batch indices walking through a fresh random permutation each epoch."""
 
@@ -485,8 +528,9 @@ def fit_deep_kernel(
     ``nll + state_weight * state_mse + ssl_weight * infonce``
 
     * ``nll``: negative exact MLL per point (summed over outputs, GP priors included) of all ``n``
-      training latents, standardized as the policy standardizes features, targets standardized as
-      in :meth:`GPPolicy.fit`;
+      training latents (of a random subset containing the batch with ``mll_subset``, or the policy's
+      ``fit_subset``, below ``n``), standardized as the policy standardizes features, targets
+      standardized as in :meth:`GPPolicy.fit`;
     * ``state_mse`` (only with ``aux_targets`` ``[n, k]``, aligned with the policy's training rows,
       e.g. the simulator's ground-truth state): mean squared error on the batch between
       ``feature.state_head(z)`` (``z`` the standardized latent, the GP's input) and the targets
@@ -622,6 +666,10 @@ def _fit_impl(policy, options, X, Y, T, P, head, optimizer, objective, t0) -> De
     gen = torch.Generator().manual_seed(seed)
     b = n if options.batch_size is None else min(options.batch_size, n)
     full = b >= n
+    # subset-of-data MLL in the joint loop (and the GP pre-fit): None, or the number of latents per step
+    sub_size = options.mll_subset if options.mll_subset is not None else policy.fit_subset
+    if sub_size is not None and n <= sub_size:
+        sub_size = None
     history: list[float] = []
     term_history: dict[str, list[float]] = {}
     best = {"loss": math.inf, "it": -1, "feature": None, "gp": None, "aux": {}}
@@ -677,7 +725,11 @@ def _fit_impl(policy, options, X, Y, T, P, head, optimizer, objective, t0) -> De
             # hundreds of steps to move e.g. the noise by a factor 30, while the encoder compensates
             with torch.no_grad():
                 Z0 = _standardize_like_policy(policy, table)
-            prefit = _prefit_gp(policy, gp_params, Z0, Yt, jitter, options.gp_iterations)
+            Y0 = Yt
+            if sub_size is not None:
+                rows = torch.randperm(n, generator=gen)[:sub_size].sort().values.to(device)
+                Z0, Y0 = Z0[rows], Yt[:, rows].contiguous()
+            prefit = _prefit_gp(policy, gp_params, Z0, Y0, jitter, options.gp_iterations)
             if full:
                 table = None
         ssl_batches = _Batches(P.shape[0], min(options.ssl_batch_size, P.shape[0]), gen, device) if P is not None else None
@@ -694,7 +746,11 @@ def _fit_impl(policy, options, X, Y, T, P, head, optimizer, objective, t0) -> De
                 z = _encode(feature, X[idx])
                 Z = table.index_put((idx,), z)
             Zs = _standardize_like_policy(policy, Z)
-            nll = -exact_marginal_log_likelihood(policy.gp, Zs, Yt, jitter=jitter).sum()
+            if sub_size is None:
+                nll = -exact_marginal_log_likelihood(policy.gp, Zs, Yt, jitter=jitter).sum()
+            else:
+                rows = _subset_rows(n, sub_size, idx, gen).to(device)
+                nll = -exact_marginal_log_likelihood(policy.gp, Zs[rows], Yt[:, rows], jitter=jitter).sum()
             loss = nll
             terms = {"nll": float(nll.detach())}
             if T is not None:
@@ -772,7 +828,8 @@ def _fit_impl(policy, options, X, Y, T, P, head, optimizer, objective, t0) -> De
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", GPFitWarning)
             gp_result = _call_with_threads(
-                policy._threads_for(n, 512), policy._fit, options.gp_iterations, False, optimizer, objective, Feat
+                policy._threads_for(policy._fit_size(n), 512), policy._fit, options.gp_iterations, False, optimizer,
+                objective, Feat,
             )
         if not gp_result.success:
             raise _DeepKernelFailed(f"the GP-only fit on the eval-mode features failed ({gp_result.message})")
@@ -787,6 +844,8 @@ def _fit_impl(policy, options, X, Y, T, P, head, optimizer, objective, t0) -> De
     steps = len(history)
     how = "early stop (patience)" if stopped_early else "iteration limit"
     mode = "full batch" if full else f"batch {b} of {n}"
+    if sub_size is not None:
+        mode += f", MLL of {max(sub_size, b) if not full else sub_size} of {n} latents per step"
     msg = (
         f"deep kernel: {prefit}; {steps} joint Adam steps ({mode}, {how}), loss {history[0] if history else math.nan:.4g} -> "
         f"best {best['loss']:.4g} at step {best['it']}; batch-norm statistics recomputed on {n} points; then "
@@ -807,6 +866,7 @@ def _fit_impl(policy, options, X, Y, T, P, head, optimizer, objective, t0) -> De
         gp_result.jitter,
         n,
         stopped_early,
+        gp_result.subset_size,
         initial_loss=history[0] if history else math.nan,
         best_loss=best["loss"],
         best_iteration=best["it"],

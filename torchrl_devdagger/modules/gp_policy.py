@@ -38,6 +38,7 @@ _FORMAT = "torchrl_devdagger.GPPolicy"
 _FORMAT_VERSION = 1
 _ACTION_MAPPINGS = ("identity", "discrete")
 _OBJECTIVES = ("fast", "gpytorch")
+_SUBSET_SEED = 0x5EED_5B5E7  # base seed of the fit_subset draws (combined with num_fits and n)
 
 
 class GPFitWarning(UserWarning):
@@ -62,6 +63,9 @@ class FitResult:
         n_data (int): number of training points.
         converged (bool): whether L-BFGS stopped on its tolerances before ``iterations``
             (False for Adam and on failure).
+        subset_size (int or None): number of training points whose exact MLL the hyperparameters
+            maximized (``loss`` is per point of that subset), None when all ``n_data`` were used
+            (see ``GPPolicy(fit_subset=...)``).
     """
 
     success: bool
@@ -74,6 +78,7 @@ class FitResult:
     jitter: float | None
     n_data: int
     converged: bool = False
+    subset_size: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """The result as a plain dict."""
@@ -207,10 +212,22 @@ class GPPolicy(TensorDictModuleBase):
         feature_batch_size (int): batch size used to encode the training set with ``feature``.
         num_threads (int, "auto" or None): torch intra-op threads for the GP computations (set
             temporarily with ``torch.set_num_threads`` and restored). ``"auto"`` (default): one thread
-            for queries of at most 64 points and for fits/cache builds with at most 512 points (small
-            kernels gain nothing from threads, and lose a lot when the cores are oversubscribed),
-            torch's setting otherwise. An int applies to all GP computations; None never changes
-            torch's setting.
+            for queries of at most 64 points and for fits/cache builds with at most 512 points (a fit
+            counts the points of its ``fit_subset``; small kernels gain nothing from threads, and lose
+            a lot when the cores are oversubscribed), torch's setting otherwise. An int applies to all
+            GP computations; None never changes torch's setting.
+        fit_subset (int, optional): subset-of-data hyperparameter estimation. When set and
+            ``n_data > fit_subset``, :meth:`fit` (L-BFGS/Adam; also the GP-only fits inside a
+            deep-kernel fit) maximizes the exact MLL of ``fit_subset`` training points drawn at
+            random without replacement, instead of all ``n_data``: an ``O(fit_subset^3)`` instead of
+            ``O(n^3)`` objective. The standardization statistics, the posterior and every prediction
+            still use all ``n_data`` points (exact). The draw is deterministic: a
+            ``torch.Generator`` seeded from a fixed seed, ``num_fits`` and ``n_data`` (both in the
+            ``state_dict``), so runs are reproducible and a resumed run draws the subsets the original
+            would have; successive warm refits see different subsets. The subset's optimum is biased
+            (fewer neighbours per point favour smoother functions: longer lengthscales or more noise,
+            and the hyperprior weighs ``n / fit_subset`` times more per point); with a few hundred
+            points it is typically close to the full-data optimum. None (default): all points.
 
     Examples:
         >>> import torch
@@ -266,6 +283,7 @@ class GPPolicy(TensorDictModuleBase):
         check_finite: bool = True,
         feature_batch_size: int = 1024,
         num_threads: int | str | None = "auto",
+        fit_subset: int | None = None,
     ) -> None:
         super().__init__()
         # ---------------------------------------------------------------- argument checks
@@ -283,6 +301,11 @@ class GPPolicy(TensorDictModuleBase):
             raise ValueError(f"GPPolicy(capacity={capacity!r}): capacity must be a positive int (maximum number of training points).")
         if not (num_threads is None or num_threads == "auto" or (isinstance(num_threads, int) and num_threads >= 1)):
             raise ValueError(f"GPPolicy(num_threads={num_threads!r}): expected 'auto', None or a positive int.")
+        if fit_subset is not None and (isinstance(fit_subset, bool) or not isinstance(fit_subset, int) or fit_subset < 2):
+            raise ValueError(
+                f"GPPolicy(fit_subset={fit_subset!r}): expected None (fit on all points) or an int >= 2 (the number "
+                "of training points whose exact MLL the hyperparameter fits maximize)."
+            )
         if input_normalization not in ("data", "none"):
             raise ValueError(f"GPPolicy(input_normalization={input_normalization!r}): expected 'data' or 'none'.")
         if target_scale is not None and not (math.isfinite(float(target_scale)) and float(target_scale) > 0):
@@ -324,6 +347,7 @@ class GPPolicy(TensorDictModuleBase):
         self.check_finite = bool(check_finite)
         self.feature_batch_size = int(feature_batch_size)
         self.num_threads = num_threads
+        self.fit_subset = None if fit_subset is None else int(fit_subset)
 
         self.in_keys = in_keys
         self.loc_key = unravel_key(loc_key)
@@ -374,6 +398,7 @@ class GPPolicy(TensorDictModuleBase):
             "check_finite": self.check_finite,
             "feature_batch_size": self.feature_batch_size,
             "num_threads": num_threads,
+            "fit_subset": self.fit_subset,
         }
 
         # ---------------------------------------------------------------- submodules
@@ -929,6 +954,10 @@ class GPPolicy(TensorDictModuleBase):
         hyperparameters and statistics are restored, a :class:`GPFitWarning` is emitted and the
         result has ``success=False``: this method does not raise for numerical failures.
 
+        With ``fit_subset`` set and ``n_data > fit_subset`` the objective is the exact MLL of the
+        ``fit_subset`` rows of :meth:`fit_subset_indices` (subset-of-data estimation; ``loss`` is per
+        point of the subset); the statistics and the posterior use every point.
+
         With ``train_feature=True`` the feature module (e.g. a
         :class:`~torchrl_devdagger.modules.PixelEncoder`) and the GP hyperparameters are trained
         jointly on the exact marginal log-likelihood (deep kernel learning), see
@@ -968,8 +997,29 @@ class GPPolicy(TensorDictModuleBase):
                 "pass train_feature=True to train the feature module jointly, or drop them."
             )
         return _call_with_threads(
-            self._threads_for(self.n_data, 512), self._fit, iterations, train_feature, optimizer, objective
+            self._threads_for(self._fit_size(self.n_data), 512), self._fit, iterations, train_feature, optimizer, objective
         )
+
+    def _fit_size(self, n: int) -> int:
+        """Number of points whose MLL a hyperparameter fit on ``n`` points maximizes (``fit_subset`` or ``n``)."""
+        return n if self.fit_subset is None else min(n, self.fit_subset)
+
+    def fit_subset_indices(self, n: int | None = None) -> torch.Tensor | None:
+        """The training rows the next :meth:`fit` maximizes the MLL of (``fit_subset``), or None for all.
+
+        Sorted ``[fit_subset]`` long indices into the first ``n`` (default ``n_data``) rows, drawn
+        without replacement by a ``torch.Generator`` seeded from a fixed seed, ``num_fits`` and ``n``:
+        the same state gives the same subset (it is a function of the ``state_dict``), and the next
+        successful fit, which increments ``num_fits``, draws another. None when ``fit_subset`` is None
+        or ``n <= fit_subset``.
+        """
+        n = self.n_data if n is None else int(n)
+        size = self.fit_subset
+        if size is None or n <= size:
+            return None
+        seed = (_SUBSET_SEED + 1_000_003 * int(self.num_fits) + n) % (2**63)
+        gen = torch.Generator().manual_seed(seed)
+        return torch.randperm(n, generator=gen)[:size].sort().values.to(self.device)
 
     def _input_statistics(self, F: torch.Tensor, differentiable: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """``(mean, std)`` standardizing the features ``F`` ``[n, d]``, by the policy's rules.
@@ -1039,6 +1089,10 @@ class GPPolicy(TensorDictModuleBase):
                 getattr(self, name).copy_(val)
             Z = (F - x_mean) / x_std
             Yt = ((Y - y_mean) / y_std).T.contiguous()
+            # subset of data: the statistics above (and the posterior) use all n points, the MLL only these
+            subset = self.fit_subset_indices(n)
+            if subset is not None:
+                Z, Yt = Z[subset], Yt[:, subset].contiguous()
         start = [p.detach().clone() for p in params]
         self.gp.set_train_data(Z, Yt, strict=False)
 
@@ -1082,13 +1136,17 @@ class GPPolicy(TensorDictModuleBase):
             opt_name, jitter, loss, iters = accepted
             msg = (
                 f"{opt_name}: {iters} iterations ({evaluations[0]} evaluations), loss {loss:.6g}"
+                + (f" (MLL of a random subset of {Z.shape[0]} of {n} points)" if subset is not None else "")
                 + (", converged" if (opt_name == "lbfgs" and iters < iterations) else ", iteration limit reached")
             )
             if messages:
                 msg = "; ".join(messages) + f"; then {msg}"
                 warnings.warn("GPPolicy.fit(): " + msg, GPFitWarning, stacklevel=4)
             converged = opt_name == "lbfgs" and iters < iterations
-            result = FitResult(True, loss, iters, evaluations[0], seconds, msg, opt_name, jitter, n, converged)
+            result = FitResult(
+                True, loss, iters, evaluations[0], seconds, msg, opt_name, jitter, n, converged,
+                None if subset is None else int(subset.numel()),
+            )
             with torch.no_grad():
                 self.num_fits.add_(1)
         self._data_version += 1

@@ -16,6 +16,7 @@ condition_online: true       # condition on each label the moment it is taken (h
 capacity: 5000
 fit_iterations: 50
 warm_fit_iterations: 50
+fit_subset: null             # hyperparameter fits on all points (the posterior always uses all of them)
 pixels:                      # overrides for a visual novice (env.from_pixels=true): the GP lives on the encoder's latents
   mean: constant             # the latent has no fixed sign convention: no odd linear mean
   mean_bias: true
@@ -24,3 +25,4 @@ pixels:                      # overrides for a visual novice (env.from_pixels=tr
   lengthscale_bounds: [0.05, 20.0]   # standardized latent units
   lengthscale_prior: default
   capacity: 2000             # with the mirror: twice the labels of a 1000-step run
+  fit_subset: 500            # hyperparameters (GP-only and joint deep-kernel fits) on the exact MLL of 500 random points: O(500^3) not O(n^3); predictions still exact on all n
