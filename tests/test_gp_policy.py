@@ -936,3 +936,22 @@ def test_fit_subset_draw_is_deterministic_and_survives_state_dict_and_save(tmp_p
 def test_fit_subset_is_validated(value):
     with pytest.raises(ValueError, match="fit_subset"):
         GPPolicy(2, fit_subset=value)
+
+
+def test_save_writes_only_the_filled_rows_of_the_training_buffers(tmp_path):
+    """A 5000-row buffer holding 10 points is saved as 10 rows and loads back to full capacity."""
+    from torchrl_devdagger.modules import GPPolicy
+
+    torch.manual_seed(0)
+    policy = GPPolicy(input_dim=2, action_dim=1, capacity=5000, obs_shape=(2,))
+    X = torch.rand(10, 2)
+    policy.set_data(X, X.sum(-1, keepdim=True))
+    policy.save(tmp_path / "p.pt")
+    payload = torch.load(tmp_path / "p.pt", weights_only=True)
+    assert payload["state_dict"]["train_inputs"].shape == (10, 2) and payload["data_rows"] == 10
+    loaded = GPPolicy.load(tmp_path / "p.pt")
+    assert loaded.train_inputs.shape == (5000, 2) and loaded.n_data == 10
+    probe = torch.rand(5, 2)
+    torch.testing.assert_close(loaded.predict(probe)[0], policy.predict(probe)[0])
+    loaded.extend(torch.rand(3, 2), torch.rand(3, 1))  # room for more, as before saving
+    assert loaded.n_data == 13

@@ -6,6 +6,7 @@ builds one component.
 """
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 from typing import Any
 
@@ -14,6 +15,7 @@ from torchrl_devdagger.dagger import (
     GATES,
     EnsembleLearner,
     ExpertQueryTransform,
+    FleetGate,
     GPLearner,
     LabelledReplayBuffer,
     MLPLearner,
@@ -37,6 +39,8 @@ __all__ = [
     "make_learner",
     "make_protocol",
     "make_training_env",
+    "num_envs_option",
+    "training_env_seeds",
     "make_eval_env_fn",
     "make_dataset",
     "make_encoder",
@@ -276,17 +280,32 @@ _ENSEMBLE_PIXELS = (
 )
 
 
+FLEET_GATES = ("uncertainty", "quantile")
+
+
 def make_gate_from_config(cfg: Mapping[str, Any], *, seed: int) -> Any:
     """The gate from the ``gate`` config group (``name`` plus that gate's options).
 
     ``name: quantile`` is a ThriftyDAgger-style :class:`~torchrl_devdagger.dagger.QuantileGate`
-    (``rate``, ``std``, ``window``, ``min_history``).
+    (``rate``, ``std``, ``window``, ``min_history``). ``fleet_budget`` (``null``: no budget), for
+    the ``uncertainty`` and ``quantile`` gates, caps the expert's queries per collection step over
+    all envs (:class:`~torchrl_devdagger.dagger.FleetGate`); a warm-up wraps it,
+    ``WarmupGate(FleetGate(gate, fleet_budget), warmup_steps)``, and respects the budget too.
     """
     name = check_choice("gate.name", _get(cfg, "name", "uncertainty"), GATES)
-    options = {k: v for k, v in dict(cfg).items() if k not in ("name", "warmup_steps") and v is not None}
+    options = {k: v for k, v in dict(cfg).items() if k not in ("name", "warmup_steps", "fleet_budget") and v is not None}
     if name in ("beta_mixture", "random"):
         options.setdefault("seed", seed)
     gate = make_gate(name, **options)
+    budget = _get(cfg, "fleet_budget")
+    if budget is not None:
+        if name not in FLEET_GATES:
+            raise ValueError(
+                f"gate.fleet_budget={budget!r} is not allowed with gate.name={name!r}: a fleet budget ranks the "
+                f"uncertain envs by std / threshold, which only the {' and '.join(FLEET_GATES)} gates have; "
+                "set gate.fleet_budget=null."
+            )
+        gate = FleetGate(gate, check_int("gate.fleet_budget", budget, minimum=1))
     warmup = check_int("gate.warmup_steps", _get(cfg, "warmup_steps", 0), minimum=0)
     return WarmupGate(gate, warmup) if warmup > 0 else gate
 
@@ -321,6 +340,28 @@ def env_options(env_cfg: Mapping[str, Any] | None) -> dict[str, Any]:
     return options
 
 
+MAX_NUM_ENVS = 1000
+
+
+def num_envs_option(collector_cfg: Mapping[str, Any] | None) -> int:
+    """``collector.num_envs`` (default 1), checked: an integer in ``[1, 1000]``."""
+    num_envs = check_int("collector.num_envs", _get(collector_cfg, "num_envs", 1), minimum=1)
+    if num_envs > MAX_NUM_ENVS:
+        raise ValueError(
+            f"collector.num_envs={num_envs} is not allowed: at most {MAX_NUM_ENVS} (the training seeds of "
+            "seed s are 1000 * s + i, and must not reach those of seed s + 1)."
+        )
+    return num_envs
+
+
+def training_env_seeds(seed: int, num_envs: int = 1) -> list[int]:
+    """The env seeds of a training run of seed ``seed``: ``[seed]`` alone, ``1000 * seed + i`` for N envs.
+
+    Disjoint from the evaluation seeds (``1_000_000 + ...``) for ``seed < 1000``.
+    """
+    return [int(seed)] if num_envs == 1 else [1000 * int(seed) + i for i in range(num_envs)]
+
+
 def make_training_env(
     env_cfg: Mapping[str, Any] | None,
     protocol: Protocol,
@@ -330,6 +371,7 @@ def make_training_env(
     seed: int,
     execute_expert: bool = True,
     random_action_prob: float = 0.0,
+    num_envs: int = 1,
 ):
     """The collection env: cart-pole at the protocol's cap + the query transform.
 
@@ -338,13 +380,28 @@ def make_training_env(
     probability, as DART injects noise into demonstrations: the run visits (and the gate can ask
     about) the perturbed states an evaluation with noise reaches. Labels stay the expert's
     commands at the visited states.
+
+    ``num_envs`` (``collector.num_envs``) > 1 builds a fleet: a TorchRL
+    :class:`~torchrl.envs.SerialEnv` of ``num_envs`` copies of the env, each with its own seed
+    (:func:`training_env_seeds`) and its own step counter (and noise generator), and the query
+    transform appended once over the batch, so the gate sees the N envs of a step together (a
+    :class:`~torchrl_devdagger.dagger.FleetGate` shares its budget among them) and the expert
+    keeps one controller per env. ``num_envs=1`` is the single env, as before.
     """
     name = check_choice("env.name", _get(env_cfg, "name", "CartPole-v1"), ENV_NAMES)
-    env = make_env(
-        name, max_steps=protocol.max_steps, seed=seed,
+    num_envs = check_int("collector.num_envs", num_envs, minimum=1)
+    options = dict(
+        max_steps=protocol.max_steps,
         random_action_prob=check_probability("collector.random_action_prob", random_action_prob),
         **env_options(env_cfg),
     )
+    if num_envs == 1:
+        env = make_env(name, seed=seed, **options)
+    else:
+        from torchrl.envs import SerialEnv, TransformedEnv
+
+        makers = [functools.partial(make_env, name, seed=s, **options) for s in training_env_seeds(seed, num_envs)]
+        env = TransformedEnv(SerialEnv(num_envs, makers))
     env.append_transform(ExpertQueryTransform(expert, gate, execute_expert=execute_expert))
     return env
 
@@ -390,13 +447,19 @@ def make_dataset(
 
 def check_config(cfg: Mapping[str, Any]) -> None:
     """Validates a recipe config before any work (each ``make_*`` re-checks its own group)."""
-    collection_budget(cfg, make_protocol(cfg["protocol"]))
+    total_frames, _ = collection_budget(cfg, make_protocol(cfg["protocol"]))
+    num_envs = num_envs_option(cfg.get("collector"))
+    if total_frames % num_envs:
+        raise ValueError(
+            f"collector.total_frames={total_frames} is not allowed with collector.num_envs={num_envs}: it counts "
+            f"env steps over all envs and must be a multiple of num_envs (e.g. {num_envs * max(1, total_frames // num_envs)})."
+        )
     gate = cfg.get("gate", {})
     check_choice("gate.name", _get(gate, "name", "uncertainty"), GATES)
     if _get(gate, "alpha") is not None:
         check_positive("gate.alpha", gate["alpha"])
-    if _get(gate, "name") == "quantile":
-        make_gate_from_config(gate, seed=0)  # checks rate, std, window, min_history, warmup_steps
+    if _get(gate, "name") == "quantile" or _get(gate, "fleet_budget") is not None:
+        make_gate_from_config(gate, seed=0)  # checks rate, std, window, min_history, warmup_steps, fleet_budget
     check_choice("env.name", _get(cfg.get("env"), "name", "CartPole-v1"), ENV_NAMES)
     check_choice("expert.name", _get(cfg.get("expert"), "name", "pid"), EXPERTS)
     novice = cfg.get("novice", {})

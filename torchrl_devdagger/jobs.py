@@ -69,7 +69,8 @@ def gated_query_rate(results: Sequence[Mapping[str, Any]]) -> float:
     rates = []
     for r in results:
         train = r["train"]
-        steps = train["frames"] - int(train.get("warmup_steps", 0))
+        # frames count env steps; a warm-up step of a fleet of N envs is N of them
+        steps = train["frames"] - int(train.get("warmup_steps", 0)) * int(train.get("num_envs", 1))
         rates.append((r["expert_labels"] - r.get("forced_labels", 0)) / steps if steps > 0 else 0.0)
     return sum(rates) / len(rates) if rates else math.nan
 

@@ -16,6 +16,7 @@ from typing import Any
 import torch
 
 from torchrl_devdagger.dagger import DAggerTrainer, GPLearner
+from torchrl_devdagger.dagger.trainer import BATCHED_RESUME_ERROR, collection_batch
 from torchrl_devdagger.evaluation import EvalStats, evaluate_policy
 from torchrl_devdagger.evaluation.curve import LearningCurve, curve_frames
 from torchrl_devdagger.factories import (
@@ -31,6 +32,8 @@ from torchrl_devdagger.factories import (
     make_learner,
     make_protocol,
     make_training_env,
+    num_envs_option,
+    training_env_seeds,
 )
 
 __all__ = ["run_recipe", "run_diagnostics", "eval_seeds", "make_logger", "format_table", "hydra_entry_point"]
@@ -156,6 +159,9 @@ def run_recipe(cfg: Mapping[str, Any], run_dir: str | Path, *, resume: bool = Fa
     torch.manual_seed(seed)
     protocol = make_protocol(cfg["protocol"])
     collector_cfg = cfg.get("collector", {}) or {}
+    num_envs = num_envs_option(collector_cfg)  # > 1: a fleet of envs sharing the expert
+    if resume and num_envs > 1:
+        raise ValueError(BATCHED_RESUME_ERROR)
     total_frames, refit_every = collection_budget(cfg, protocol)
     device = cfg.get("device") or "cpu"
     input_key = novice_input_key(cfg.get("env"))
@@ -167,6 +173,7 @@ def run_recipe(cfg: Mapping[str, Any], run_dir: str | Path, *, resume: bool = Fa
         cfg.get("env"), protocol, expert, gate, seed=seed,
         execute_expert=bool(collector_cfg.get("execute_expert", True)),
         random_action_prob=float(collector_cfg.get("random_action_prob") or 0.0),
+        num_envs=num_envs,
     )
     learner = make_learner(cfg.get("novice", {}), env_cfg=cfg.get("env"), encoder_cfg=cfg.get("encoder"), device=device, seed=seed)
     pairs_key = getattr(learner, "pairs_key", None)
@@ -177,7 +184,7 @@ def run_recipe(cfg: Mapping[str, Any], run_dir: str | Path, *, resume: bool = Fa
     seeds = eval_seeds(seed, protocol.eval_episodes)
     callbacks = []
     if evaluation["curve_points"]:
-        at = curve_frames(evaluation["curve_points"], total_frames, math.gcd(refit_every, total_frames))
+        at = curve_frames(evaluation["curve_points"], total_frames, collection_batch(total_frames, refit_every, num_envs))
         curve_seeds = eval_seeds(seed, evaluation["curve_episodes"])
         callbacks.append(LearningCurve(make_eval_env, curve_seeds, protocol.max_steps, at))
 
@@ -223,6 +230,15 @@ def run_recipe(cfg: Mapping[str, Any], run_dir: str | Path, *, resume: bool = Fa
             "episode_lengths": train.episode_lengths,
             "thresholds": train.thresholds,
             "labels_per_batch": train.labels_per_batch,
+            # the fleet (collector.num_envs): per-env figures, each list summing to its total
+            "num_envs": train.num_envs,
+            "env_seeds": training_env_seeds(seed, num_envs),
+            "labels_per_env": train.labels_per_env,
+            "novice_steps_per_env": train.novice_steps_per_env,
+            "novice_share_per_env": train.novice_share_per_env(),
+            "denied_queries": train.denied_queries,
+            "denied_per_env": train.denied_per_env,
+            "max_labels_per_step": train.max_labels_per_step,
         },
         "curve": [*train.curve, final],
         "eval_seeds": seeds,
@@ -243,7 +259,7 @@ def run_recipe(cfg: Mapping[str, Any], run_dir: str | Path, *, resume: bool = Fa
     if logger is not None:
         for name, s in stats.items():
             logger.log_scalar(f"eval/{name}_balanced_duration", s.mean_balanced_duration, step=train.frames)
-    env.close()
+    env.close(raise_if_closed=False)  # the collector may have closed it (a SerialEnv refuses a second close)
     return results
 
 
@@ -263,9 +279,15 @@ def hydra_entry_point(config_name: str, config_dir: str | Path) -> None:
         run_dir = resume or HydraConfig.get().runtime.output_dir
         results = run_recipe(OmegaConf.to_container(cfg, resolve=True), run_dir, resume=bool(resume))
         train = results["train"]
+        steps = (f"{train['frames']} collection steps" if train.get("num_envs", 1) == 1 else
+                 f"{train['frames']} env steps ({train['frames'] // train['num_envs']} collection steps of {train['num_envs']} envs)")
         print(f"\n{config_name}, {results['protocol']} protocol, seed {results['seed']}: "
-              f"{train['frames']} collection steps in {train['wall_seconds']:.1f} s")
+              f"{steps} in {train['wall_seconds']:.1f} s")
         print(format_table(results))
+        if train.get("num_envs", 1) > 1:
+            print(f"{train['num_envs']} envs: expert labels per env {train['labels_per_env']}, "
+                  f"novice-step share per env {[round(x, 2) for x in train['novice_share_per_env']]}, "
+                  f"{train['denied_queries']} queries denied by the budget")
         print(f"run folder: {run_dir}")
 
     main()

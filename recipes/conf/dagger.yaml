@@ -22,6 +22,7 @@ collector:
   refit_every: 30
   execute_expert: true     # where queried, the expert's action is executed (the paper's choice)
   random_action_prob: 0.0  # DART-style noise: a uniform random action replaces the executed one this often
+  num_envs: 1              # > 1: a fleet of envs sharing the expert (SerialEnv); frames count env steps over all envs
 dataset:
   max_size: null           # null: collector.total_frames rows (a run cannot take more labels)
   label_mode: expert       # expert | expert_and_novice (the authors' self-labelling, for faithfulness runs)

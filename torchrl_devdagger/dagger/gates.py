@@ -20,6 +20,7 @@ from torchrl_devdagger._validation import check_choice, check_int, check_positiv
 __all__ = [
     "AlwaysQuery",
     "BetaMixtureGate",
+    "FleetGate",
     "Gate",
     "GateDecision",
     "NeverQuery",
@@ -41,12 +42,14 @@ class GateDecision:
         execute_expert: the env executes the expert's action instead of the novice's.
         threshold: the std threshold in force (``nan`` for gates that use none).
         forced: queries made regardless of the rule (a warm-up), reported apart; ``None`` for none.
+        denied: queries the rule asked for that a budget refused (:class:`FleetGate`); ``None`` for none.
     """
 
     query: torch.Tensor
     execute_expert: torch.Tensor
     threshold: torch.Tensor
     forced: torch.Tensor | None = None
+    denied: torch.Tensor | None = None
 
 
 class Gate:
@@ -58,6 +61,18 @@ class Gate:
 
     def decide(self, tensordict: TensorDictBase) -> GateDecision:
         raise NotImplementedError
+
+    def decide_warmup(self, tensordict: TensorDictBase) -> GateDecision:
+        """The decision of a warm-up step (:class:`WarmupGate`): every env queries and the expert acts.
+
+        The gate still decides (its state advances as on any step); the queries its rule would
+        not have made are flagged as forced. A gate that caps the queries (:class:`FleetGate`)
+        overrides this so that a warm-up respects the cap.
+        """
+        decision = self.decide(tensordict)
+        forced = ~decision.query
+        query = self._constant(tensordict, True)
+        return GateDecision(query, query, decision.threshold, forced)
 
     def state_dict(self) -> dict[str, Any]:
         """State to checkpoint (random generators, counters)."""
@@ -158,7 +173,9 @@ class WarmupGate(Gate):
     over (with a linear-mean GP, it pins the mean's weights down, which a gate on the GP's std
     cannot see: the mean's weights carry no uncertainty). Its labels are flagged as forced
     (``"expert_forced"``) and counted apart. Steps are counted per call, whatever the number
-    of envs.
+    of envs: a warm-up step forces every env of the call, except under a :class:`FleetGate`
+    (``WarmupGate(FleetGate(gate, budget), steps)``), whose warm-up steps spend exactly the
+    budget (see :meth:`FleetGate.decide_warmup`).
 
     Args:
         gate (Gate): the rule after the warm-up.
@@ -176,12 +193,7 @@ class WarmupGate(Gate):
     def decide(self, tensordict: TensorDictBase) -> GateDecision:
         warm = self.step < self.steps
         self.step += 1
-        decision = self.gate.decide(tensordict)
-        if not warm:
-            return decision
-        forced = ~decision.query
-        query = self._constant(tensordict, True)
-        return GateDecision(query, query, decision.threshold, forced)
+        return self.gate.decide_warmup(tensordict) if warm else self.gate.decide(tensordict)
 
     def state_dict(self) -> dict[str, Any]:
         return {"step": self.step, "gate": self.gate.state_dict()}
@@ -343,6 +355,123 @@ class QuantileGate(Gate):
         history = state["history"]
         self.history = None if history is None else history.clone().to(torch.float64)
         self.count = int(state["count"])
+
+
+class FleetGate(Gate):
+    """A fleet's expert budget: over the envs of one call, at most ``budget`` query the expert.
+
+    N envs share one expert that can label (and drive) at most ``budget`` of them per collection
+    step. ``gate`` (an :class:`UncertaintyGate` or a :class:`QuantileGate`: any gate with a
+    ``std_key`` whose decision reports a threshold) flags the uncertain envs; when more than
+    ``budget`` are flagged, the ones whose std is largest relative to their own threshold
+    (``std / threshold``, the largest std over action dims) win, ties broken by env index, lowest
+    first, as Fleet-DAgger (Hoque et al., 2022) allocates its humans to the robots of highest
+    priority. The other flagged envs neither query nor execute the expert: they act as the
+    novice, and are reported as ``denied``. With ``budget`` or fewer flagged envs the decision
+    is the wrapped gate's, unchanged.
+
+    An env whose ratio is undefined (no threshold in force, e.g. a :class:`QuantileGate` still
+    filling its history, or a missing or non-finite std) ranks first, as its rule queries
+    whatever the std; among those, the larger std first, then the lower index.
+
+    Warm-up: compose as ``WarmupGate(FleetGate(gate, budget), steps)``. A warm-up step spends
+    exactly the budget: the ``budget`` highest-ranked envs (the rule's flagged envs first, then
+    by ratio) query and the expert drives them, the queries the rule would not have made are
+    flagged as forced, and the other envs act as the novice. A warm-up thus gives ``budget *
+    steps`` labels, the single-env warm-up's ``steps`` labels at ``budget=1``, never more than
+    the budget in one step. (Wrapping the other way round, ``FleetGate(WarmupGate(...))``, is
+    refused: the warm-up gate has no std of its own.)
+
+    :meth:`state_dict` and :meth:`load_state_dict` are the wrapped gate's (the fleet gate keeps
+    no state of its own).
+
+    Args:
+        gate (Gate): the rule that flags uncertain envs; it must have a ``std_key`` (the std entry
+            it reads) and report a threshold per env.
+        budget (int): expert queries per call over all envs, >= 1 (``gate.fleet_budget``).
+
+    Raises:
+        ValueError: for a budget that is not an integer >= 1, naming ``gate.fleet_budget``.
+        TypeError: for a gate without a std and a threshold.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> gate = FleetGate(UncertaintyGate(alpha=0.5), budget=1)
+        >>> td = TensorDict(scale=torch.tensor([[0.6], [0.9], [0.8], [0.2]]),
+        ...                 prior_std=torch.tensor([[1.0], [1.0], [0.5], [1.0]]), batch_size=[4])
+        >>> decision = gate.decide(td)  # ratios 1.2, 1.8, 3.2, 0.4: envs 0, 1, 2 flagged
+        >>> decision.query
+        tensor([False, False,  True, False])
+        >>> decision.denied
+        tensor([ True,  True, False, False])
+    """
+
+    def __init__(self, gate: Gate, budget: int):
+        if not isinstance(gate, Gate):
+            raise TypeError(f"FleetGate wraps a Gate, got {type(gate).__name__}.")
+        if isinstance(gate, WarmupGate):
+            raise TypeError(
+                "FleetGate(WarmupGate(...)) is not supported: compose the warm-up outside, "
+                "WarmupGate(FleetGate(gate, budget), steps), so that warm-up queries respect the budget too."
+            )
+        if getattr(gate, "std_key", None) is None:
+            raise TypeError(
+                f"gate.fleet_budget needs a gate with a std and a threshold (uncertainty or quantile), "
+                f"got {type(gate).__name__}: it ranks the flagged envs by std / threshold."
+            )
+        self.gate = gate
+        self.budget = check_int("gate.fleet_budget", budget, minimum=1)
+        self.std_key: NestedKey = gate.std_key
+        self.decides_takeover = gate.decides_takeover
+
+    def _ranks(self, tensordict: TensorDictBase, decision: GateDecision) -> torch.Tensor:
+        """Each env's rank (0 first), flattened: flagged envs first, then by ratio, std, index."""
+        n = tensordict.batch_size.numel()
+        device = decision.query.device
+        flagged = (decision.query | decision.execute_expert).reshape(n)
+        std = tensordict.get(self.std_key, None)
+        if std is None:
+            values = torch.full((n,), math.inf, dtype=torch.float64, device=device)
+        else:
+            values = std.reshape(n, -1).amax(-1).to(torch.float64)
+            values = torch.where(torch.isfinite(values), values, math.inf)
+        threshold = decision.threshold.reshape(n).to(torch.float64)
+        usable = torch.isfinite(threshold) & (threshold > 0) & torch.isfinite(values)
+        ratio = torch.where(usable, values / torch.where(usable, threshold, 1.0), math.inf)
+        order = torch.arange(n, device=device)
+        for key in (values, ratio, flagged.to(torch.float64)):  # least significant key first; stable
+            order = order[torch.sort(key[order], descending=True, stable=True).indices]
+        ranks = torch.empty_like(order)
+        ranks[order] = torch.arange(n, device=device)
+        return ranks
+
+    def decide(self, tensordict: TensorDictBase) -> GateDecision:
+        decision = self.gate.decide(tensordict)
+        batch = tensordict.batch_size
+        flagged = decision.query | decision.execute_expert
+        if int(flagged.sum()) <= self.budget:
+            return decision
+        keep = (self._ranks(tensordict, decision) < self.budget).reshape(batch)
+        return GateDecision(
+            decision.query & keep,
+            decision.execute_expert & keep,
+            decision.threshold,
+            None if decision.forced is None else decision.forced & keep,
+            decision.query & ~keep,
+        )
+
+    def decide_warmup(self, tensordict: TensorDictBase) -> GateDecision:
+        """A warm-up step: the ``budget`` highest-ranked envs query (forced where the rule would not)."""
+        decision = self.gate.decide(tensordict)
+        flagged = decision.query | decision.execute_expert
+        query = (self._ranks(tensordict, decision) < self.budget).reshape(tensordict.batch_size)
+        return GateDecision(query, query, decision.threshold, query & ~flagged, flagged & ~query)
+
+    def state_dict(self) -> dict[str, Any]:
+        return self.gate.state_dict()
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.gate.load_state_dict(state)
 
 
 GATES = {

@@ -31,7 +31,14 @@ class ExpertQueryTransform(Transform):
     - ``"expert_executed"`` (bool ``[1]``): the env executed the expert's action;
     - ``"novice_action"``: the policy's action; ``"executed_action"``: the action taken;
     - ``"query_threshold"`` (float ``[1]``): the threshold in force (``nan`` if the gate has none);
-    - ``"expert_forced"`` (bool ``[1]``): a query the gate's rule would not have made (a warm-up).
+    - ``"expert_forced"`` (bool ``[1]``): a query the gate's rule would not have made (a warm-up);
+    - ``"expert_denied"`` (bool ``[1]``): a query the gate's rule asked for that a budget refused
+      (:class:`~torchrl_devdagger.dagger.FleetGate`; the env acted as the novice).
+
+    On a batched env (a :class:`~torchrl.envs.SerialEnv` of N envs, the transform appended once
+    over it) the gate sees the N envs of a step together, so a budget can be shared among them;
+    the expert runs on the whole batch (:class:`~torchrl_devdagger.experts.PIDExpert` keeps one
+    controller per env).
 
     Args:
         expert (TensorDictModuleBase): reads ``observation_key`` (and ``"step_count"``), writes
@@ -119,6 +126,9 @@ class ExpertQueryTransform(Transform):
                 "expert_forced": (
                     torch.zeros_like(query) if decision.forced is None else decision.forced & query
                 ).unsqueeze(-1),
+                "expert_denied": (
+                    torch.zeros_like(query) if decision.denied is None else decision.denied & ~query
+                ).unsqueeze(-1),
             },
         )
         return tensordict
@@ -147,6 +157,7 @@ class ExpertQueryTransform(Transform):
             executed_action=action_spec.clone(),
             query_threshold=Unbounded(shape=(*batch, 1), device=device),
             expert_forced=Categorical(2, shape=(*batch, 1), dtype=torch.bool, device=device),
+            expert_denied=Categorical(2, shape=(*batch, 1), dtype=torch.bool, device=device),
             shape=batch,
         )
 

@@ -26,9 +26,16 @@ from torchrl_devdagger.dagger.dataset import LabelledReplayBuffer
 from torchrl_devdagger.dagger.learners import NoviceLearner
 from torchrl_devdagger.dagger.query_transform import ExpertQueryTransform
 
-__all__ = ["DAggerTrainer", "TrainResult", "find_query_transform"]
+__all__ = ["DAggerTrainer", "TrainResult", "collection_batch", "find_query_transform"]
 
 _FORMAT = "torchrl-devdagger-checkpoint"
+
+BATCHED_RESUME_ERROR = (
+    "resume is not supported for a run over several envs (collector.num_envs > 1, a batched env): exact "
+    "resume needs the runtime state of every gymnasium env inside the SerialEnv and of its buffers, which "
+    "the checkpoint does not hold yet. Rerun from scratch, or use collector.num_envs=1 for resumable runs "
+    "(the checkpoints of a fleet run still hold the novice, the dataset, the gate and the results so far)."
+)
 
 
 def find_query_transform(env: EnvBase) -> ExpertQueryTransform:
@@ -44,9 +51,39 @@ def find_query_transform(env: EnvBase) -> ExpertQueryTransform:
     )
 
 
+def collection_batch(total_frames: int, refit_every: int, num_envs: int = 1) -> int:
+    """The collector's ``frames_per_batch``: env steps per batch, over all ``num_envs`` envs.
+
+    One env: ``gcd(refit_every, total_frames)``. ``N`` envs: a batch is a whole number of
+    collection steps (one step of each env, ``N`` env steps): ``N * gcd(ceil(refit_every / N),
+    total_frames / N)``, so ``refit_every`` is rounded up to a multiple of ``N`` (30 with 8 envs
+    refits every 32 env steps) and ``total_frames`` must be a multiple of ``N``.
+
+    Raises:
+        ValueError: if ``total_frames`` is not a multiple of ``num_envs``.
+    """
+    total_frames = check_int("total_frames", total_frames, minimum=1)
+    refit_every = check_int("refit_every", refit_every, minimum=1)
+    num_envs = check_int("num_envs", num_envs, minimum=1)
+    if total_frames % num_envs:
+        raise ValueError(
+            f"collector.total_frames={total_frames} is not allowed with collector.num_envs={num_envs}: it counts "
+            f"env steps over all envs and must be a multiple of num_envs (e.g. {num_envs * max(1, total_frames // num_envs)})."
+        )
+    return num_envs * math.gcd(-(-refit_every // num_envs), total_frames // num_envs)
+
+
 @dataclass
 class TrainResult:
-    """What a training run produced (also in the checkpoint and the logs)."""
+    """What a training run produced (also in the checkpoint and the logs).
+
+    ``frames`` counts env steps over all envs (``num_envs`` per collection step). The per-env
+    figures (lists of ``num_envs`` values) sum to the totals: ``labels_per_env`` to
+    ``expert_labels``, ``novice_steps_per_env`` (steps the expert did not drive) to ``frames -
+    expert_steps``, ``denied_per_env`` (queries a :class:`~torchrl_devdagger.dagger.FleetGate`
+    budget refused) to ``denied_queries``. ``max_labels_per_step`` is the most labels taken in
+    one collection step, over all envs.
+    """
 
     frames: int = 0
     expert_labels: int = 0
@@ -63,9 +100,20 @@ class TrainResult:
     query_rates: list[float] = field(default_factory=list)
     labels_per_batch: list[int] = field(default_factory=list)
     curve: list[dict[str, float]] = field(default_factory=list)
+    num_envs: int = 1
+    labels_per_env: list[int] = field(default_factory=list)
+    novice_steps_per_env: list[int] = field(default_factory=list)
+    denied_queries: int = 0
+    denied_per_env: list[int] = field(default_factory=list)
+    max_labels_per_step: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
+
+    def novice_share_per_env(self) -> list[float]:
+        """Per env, the share of its steps that the novice drove (the expert did not)."""
+        steps = self.frames / max(self.num_envs, 1)
+        return [n / steps if steps else math.nan for n in self.novice_steps_per_env]
 
 
 class DAggerTrainer:
@@ -85,12 +133,23 @@ class DAggerTrainer:
     RNG states, the logger step, and the env's runtime state, so ``resume=True`` continues a killed
     run exactly: same labels, same dataset, same results as an uninterrupted run with that seed.
 
+    A fleet: ``env`` may be a batched env of N envs (``TransformedEnv(SerialEnv(N, ...),
+    ExpertQueryTransform(...))``, see :func:`~torchrl_devdagger.factories.make_training_env`).
+    ``total_frames`` and ``refit_every`` then count env steps over all envs (N per collection
+    step; see :func:`collection_batch` for the batch size); labels, episode lengths, thresholds
+    and query rates are over all envs, in time order (a batch ``[N, T]`` is read step by step,
+    env by env: the dataset's ``"collection_step"`` of the label of env ``i`` at fleet step ``t``
+    is ``t * N + i``), and :class:`TrainResult` adds per-env figures. Checkpoints of a fleet run
+    hold everything but the envs' runtime state (that of N gymnasium envs inside a
+    :class:`~torchrl.envs.SerialEnv` is not snapshotted): ``resume=True`` with a batched env raises.
+
     Args:
-        env (EnvBase): a single env with an :class:`ExpertQueryTransform`.
+        env (EnvBase): a single env, or a batched env with a 1-D batch (N envs), with an
+            :class:`ExpertQueryTransform`.
         learner (NoviceLearner): the novice and how to refit it.
         dataset (LabelledReplayBuffer): the aggregated dataset.
-        total_frames (int): collection steps.
-        refit_every (int): collection steps between refits (the collector's ``frames_per_batch``).
+        total_frames (int): env steps (collection steps with one env); a multiple of N.
+        refit_every (int): env steps between refits (rounded up to a multiple of N).
         input_key (NestedKey): the dataset entry the novice learns from (``"pixels"`` for a visual novice).
         policy_device (torch.device, optional): where the collector runs the novice (e.g. ``"cuda"``);
             the env, the expert and the dataset stay on the env's device.
@@ -134,14 +193,24 @@ class DAggerTrainer:
         self.callbacks = list(callbacks)
         self.query = find_query_transform(env)
         self.query.on_label = self._on_label
-        self.result = TrainResult()
+        if len(env.batch_size) > 1:
+            raise ValueError(f"DAggerTrainer takes a single env or a 1-D batch of envs, got batch size {tuple(env.batch_size)}.")
+        self.batched = len(env.batch_size) == 1
+        self.num_envs = env.batch_size.numel()
+        self.frames_per_batch = collection_batch(self.total_frames, self.refit_every, self.num_envs)
+        self._refit_frames = self.num_envs * -(-self.refit_every // self.num_envs)
+        self.result = TrainResult(num_envs=self.num_envs)
         self._previous_executed: torch.Tensor | None = None
         self._labels_since_refit = 0
         self._resume_state: dict[str, Any] | None = None
         if resume:
             if self.run_dir is None:
                 raise ValueError("resume=True needs run_dir, the folder of the run to continue.")
+            if self.batched:
+                raise ValueError(BATCHED_RESUME_ERROR)
             self._resume_state, _ = load_checkpoint(self.run_dir)
+            if int(self._resume_state.get("num_envs", 1)) != 1:
+                raise ValueError(BATCHED_RESUME_ERROR)
 
     # ---------------------------------------------------------------- collection
     def _on_label(self, states: TensorDictBase, labels: torch.Tensor) -> None:
@@ -150,10 +219,11 @@ class DAggerTrainer:
     def _make_collector(self, frames: int) -> Collector:
         # Batches of gcd(refit_every, total_frames) steps: exactly total_frames are collected
         # (1000 with refits every 30 gives batches of 10) and refits fall every refit_every steps.
+        # With N envs a batch is N * (collection steps); see collection_batch.
         return Collector(
             self.env,
             self.learner.policy,
-            frames_per_batch=math.gcd(self.refit_every, self.total_frames),
+            frames_per_batch=self.frames_per_batch,
             total_frames=frames,
             trust_policy=True,
             auto_register_policy_transforms=False,
@@ -211,6 +281,10 @@ class DAggerTrainer:
 
     def _process_batch(self, data: TensorDictBase) -> bool:
         """Stores the batch's labels, refits if there are new ones (returns whether it did), logs."""
+        if self.batched:
+            # [N, T] -> [T, N] -> rows in time order, env by env within a step (the order in
+            # which the gate decided and the novice conditioned on the labels).
+            data = data.permute(1, 0)
         data = data.reshape(-1)
         n = data.shape[0]
         data.set("collection_step", torch.arange(self.result.frames, self.result.frames + n))
@@ -223,6 +297,7 @@ class DAggerTrainer:
         self.result.self_labels += int(rows["self_labelled"].sum()) if len(rows) else 0
         self.result.expert_steps += int(executed.sum())
         self.result.context_switches += self._count_switches(data, executed)
+        self._count_per_env(data, queried, executed)
         self.result.labels_per_batch.append(int(queried.sum()))
         self.result.query_rates.append(float(queried.float().mean()))
         done = data.get(("next", "done")).reshape(-1)
@@ -231,7 +306,7 @@ class DAggerTrainer:
 
         self._labels_since_refit += len(rows)
         fit_info: dict[str, Any] = {}
-        refit_due = self.result.frames % self.refit_every == 0 or self.result.frames >= self.total_frames
+        refit_due = self.result.frames % self._refit_frames == 0 or self.result.frames >= self.total_frames
         if refit_due and self._labels_since_refit > 0:
             self._labels_since_refit = 0
             dataset_rows = self.dataset[:]  # one copy of the dataset per refit
@@ -247,13 +322,33 @@ class DAggerTrainer:
         return bool(fit_info)
 
     def _count_switches(self, data: TensorDictBase, executed: torch.Tensor) -> int:
-        """Expert <-> novice hand-overs within episodes, across batch boundaries too."""
+        """Expert <-> novice hand-overs within episodes (each env's), across batch boundaries too."""
+        n_envs = self.num_envs
+        executed = executed.reshape(-1, n_envs)  # [T, N]
         previous = self._previous_executed
-        first_of_episode = data.get("step_count").reshape(-1) == 0
-        shifted = torch.cat([executed[:1] if previous is None else previous.reshape(1), executed[:-1]])
+        first_of_episode = data.get("step_count").reshape(-1, n_envs) == 0
+        shifted = torch.cat([executed[:1] if previous is None else previous.reshape(1, n_envs), executed[:-1]])
         switches = (executed != shifted) & ~first_of_episode
-        self._previous_executed = executed[-1:].clone()
+        self._previous_executed = executed[-1].clone()
         return int(switches.sum())
+
+    def _count_per_env(self, data: TensorDictBase, queried: torch.Tensor, executed: torch.Tensor) -> None:
+        """Per-env labels, novice steps and denied queries, and the most labels of one collection step."""
+        result, n_envs = self.result, self.num_envs
+        queried, executed = queried.reshape(-1, n_envs), executed.reshape(-1, n_envs)  # [T, N]
+        denied = data.get(("next", "expert_denied"), None)
+        denied = torch.zeros_like(queried) if denied is None else denied.reshape(-1, n_envs)
+        for name, counts in (
+            ("labels_per_env", queried.sum(0)),
+            ("novice_steps_per_env", (~executed).sum(0)),
+            ("denied_per_env", denied.sum(0)),
+        ):
+            current = getattr(result, name)
+            if len(current) != n_envs:
+                current = [0] * n_envs
+            setattr(result, name, [a + int(b) for a, b in zip(current, counts.tolist())])
+        result.denied_queries += int(denied.sum())
+        result.max_labels_per_step = max(result.max_labels_per_step, int(queried.sum(1).max()))
 
     def _log(self, data, queried, threshold, lengths, fit_info) -> None:
         if self.logger is None:
@@ -285,6 +380,7 @@ class DAggerTrainer:
         """Writes the checkpoint of the run so far to ``run_dir/checkpoint/``."""
         state = {
             "format": _FORMAT,
+            "num_envs": self.num_envs,
             "result": self.result.to_dict(),
             "learner": self.learner.state_dict(),
             "gate": self.query.gate.state_dict(),
@@ -294,7 +390,7 @@ class DAggerTrainer:
             "labels_since_refit": self._labels_since_refit,
             "logger": self.logger.state_dict() if hasattr(self.logger, "state_dict") else None,
         }
-        if collector is not None:
+        if collector is not None and not self.batched:  # a fleet's env state is not snapshotted
             carrier = collector._carrier.exclude("collector")
             state["env"] = {
                 "gym": gym_env_state(self.env),
@@ -310,6 +406,10 @@ class DAggerTrainer:
 
     def _restore(self, state: dict[str, Any]) -> None:
         self.result = TrainResult(**state["result"])
+        if not self.result.labels_per_env:  # a checkpoint from before the per-env figures
+            self.result.labels_per_env = [self.result.expert_labels]
+            self.result.novice_steps_per_env = [self.result.frames - self.result.expert_steps]
+            self.result.denied_per_env = [self.result.denied_queries]
         self.learner.load_state_dict(state["learner"])
         self.query.gate.load_state_dict(state["gate"])
         if state["expert"] is not None:

@@ -10,10 +10,11 @@ from torchrl.envs import CatFrames, Compose, GymEnv, StepCounter, TransformedEnv
 
 from torchrl_devdagger._validation import check_choice, check_int, check_probability
 from torchrl_devdagger.envs.continuous_cartpole import CONTINUOUS_CARTPOLE_ID, register
+from torchrl_devdagger.envs.fast_render import RenderFrames, check_crop
 from torchrl_devdagger.envs.pixels import CART_CROP, ResizeFrames
 from torchrl_devdagger.envs.random_action import RandomActionTransform
 
-__all__ = ["make_cartpole_env", "make_env", "ENV_NAMES"]
+__all__ = ["make_cartpole_env", "make_env", "ENV_NAMES", "RENDERERS"]
 
 # Gymnasium renders through pygame; with no screen it must not try to open one.
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
@@ -26,12 +27,17 @@ ENV_NAMES = {
     "continuous_cartpole": True,
 }
 
+# How ``from_pixels`` frames are made: gymnasium's pygame renderer + ResizeFrames, or
+# RenderFrames, which draws the small frame straight from the state (see fast_render.py).
+RENDERERS = ("gymnasium", "fast")
+
 _OPTIONS = (
     "max_steps",
     "from_pixels",
     "frame_size",
     "frames",
     "crop",
+    "renderer",
     "random_action_prob",
     "continuous",
     "seed",
@@ -46,6 +52,7 @@ def make_cartpole_env(
     frame_size: int = 64,
     frames: int = 2,
     crop: Sequence[int] | str | None = None,
+    renderer: str = "gymnasium",
     random_action_prob: float = 0.0,
     continuous: bool = False,
     seed: int | None = None,
@@ -72,6 +79,12 @@ def make_cartpole_env(
         crop (tuple, str, optional): ``(top, left, height, width)`` window of the 400 x 600 frame
             to keep before resizing, or ``"cart"`` for the band that holds the cart and pole
             (:data:`~torchrl_devdagger.envs.pixels.CART_CROP`). ``None`` keeps the whole frame.
+        renderer (str): how the frames are made. ``"gymnasium"`` (default) renders gymnasium's
+            600 x 400 frame with pygame and resizes it
+            (:class:`~torchrl_devdagger.envs.pixels.ResizeFrames`); ``"fast"`` draws the small
+            frame straight from the state with
+            :class:`~torchrl_devdagger.envs.fast_render.RenderFrames` (same scene, filter, spec
+            and frame stacking; the gymnasium env then renders nothing).
         random_action_prob (float): probability that the executed action is replaced by a
             uniform random one (the paper's evaluation noise is 0.2).
         continuous (bool): continuous-force variant instead of the discrete one.
@@ -89,6 +102,9 @@ def make_cartpole_env(
         >>> td = env.reset()
         >>> td["pixels"].shape, td["observation"].shape
         (torch.Size([6, 64, 64]), torch.Size([4]))
+        >>> fast = make_cartpole_env(from_pixels=True, renderer="fast")
+        >>> fast.observation_spec["pixels"] == env.observation_spec["pixels"]
+        True
     """
     if unknown:
         raise ValueError(
@@ -102,6 +118,9 @@ def make_cartpole_env(
     if isinstance(crop, str):
         check_choice("crop", crop, ("cart",))
         crop = CART_CROP
+    renderer = check_choice("renderer", renderer, RENDERERS)
+    if from_pixels and renderer == "fast":
+        crop = check_crop(crop)  # RenderFrames' checks, before any env is built
     if seed is not None:
         seed = check_int("seed", seed)
 
@@ -110,7 +129,7 @@ def make_cartpole_env(
         register()
     base_env = GymEnv(
         env_name,
-        from_pixels=bool(from_pixels),
+        from_pixels=bool(from_pixels) and renderer == "gymnasium",
         pixels_only=False,
         categorical_action_encoding=True,
         max_episode_steps=max_steps,
@@ -118,7 +137,10 @@ def make_cartpole_env(
     )
     transforms = [StepCounter()]
     if from_pixels:
-        transforms.append(ResizeFrames(frame_size, crop=crop, in_keys=["pixels"]))
+        if renderer == "fast":
+            transforms.append(RenderFrames(frame_size, crop=crop, in_keys=["observation"], out_keys=["pixels"]))
+        else:
+            transforms.append(ResizeFrames(frame_size, crop=crop, in_keys=["pixels"]))
         if frames > 1:
             transforms.append(CatFrames(N=frames, dim=-3, in_keys=["pixels"]))
     if random_action_prob > 0:

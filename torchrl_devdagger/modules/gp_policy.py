@@ -36,6 +36,7 @@ __all__ = ["GPPolicy", "FitResult", "GPFitWarning"]
 
 _FORMAT = "torchrl_devdagger.GPPolicy"
 _FORMAT_VERSION = 1
+_DATA_BUFFERS = ("train_inputs", "train_targets")  # [capacity, ...]: filled up to num_data
 _ACTION_MAPPINGS = ("identity", "discrete")
 _OBJECTIVES = ("fast", "gpytorch")
 _SUBSET_SEED = 0x5EED_5B5E7  # base seed of the fit_subset draws (combined with num_fits and n)
@@ -1333,7 +1334,10 @@ class GPPolicy(TensorDictModuleBase):
             "format_version": _FORMAT_VERSION,
             "config": self.config(),
             "feature": feature_cfg,
-            "state_dict": {k: v.detach().cpu().clone() for k, v in self.state_dict().items()},
+            # the training buffers have a fixed capacity; only their filled rows are written
+            "state_dict": {k: (v[: self.n_data] if k in _DATA_BUFFERS else v).detach().cpu().clone()
+                           for k, v in self.state_dict().items()},
+            "data_rows": self.n_data,
         }
         torch.save(payload, str(path))
 
@@ -1396,7 +1400,15 @@ class GPPolicy(TensorDictModuleBase):
             cfg["obs_shape"] = None
         cfg["jitter_levels"] = tuple(cfg["jitter_levels"])
         policy = cls(feature=feature, device=None, **cfg)
-        policy.load_state_dict(payload["state_dict"])
+        state = dict(payload["state_dict"])
+        if "data_rows" in payload:  # pad the filled rows back to the buffers' capacity
+            rows = int(payload["data_rows"])
+            for key in _DATA_BUFFERS:
+                filled = state[key]
+                full = torch.zeros((policy.capacity, *filled.shape[1:]), dtype=filled.dtype)
+                full[:rows] = filled[:rows]
+                state[key] = full
+        policy.load_state_dict(state)
         if device is not None:
             policy.to(device)
         return policy

@@ -5,3 +5,4 @@ std: latent              # predictive: "scale" | latent: "latent_scale" (the ens
 window: 200              # gate calls (all envs of each) in the running quantile's history
 min_history: 10          # query every step until this many stds have been seen
 warmup_steps: 20         # the expert drives and labels the first steps (counted apart as forced labels); 0: none
+fleet_budget: null       # with collector.num_envs > 1: at most this many expert queries per step over all envs (highest std / threshold first); null: no budget
