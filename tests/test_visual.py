@@ -22,6 +22,9 @@ def test_env_options_reads_the_pixel_fields_and_refuses_unknown_ones():
     assert opts == {"from_pixels": True, "frame_size": 32, "frames": 3, "crop": (140, 0, 200, 600)}
     assert novice_input_key({"from_pixels": True}) == "pixels"
     assert novice_input_key(None) == "observation"
+    assert env_options({"from_pixels": True, "renderer": "fast"})["renderer"] == "fast"
+    with pytest.raises(ValueError, match="env.renderer"):
+        env_options({"from_pixels": True, "renderer": "pygame"})
     with pytest.raises(ValueError, match="frame_sise"):
         env_options({"frame_sise": 64})
     with pytest.raises(ValueError, match="env.frame_size"):

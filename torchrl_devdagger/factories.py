@@ -316,7 +316,7 @@ def make_expert_from_config(cfg: Mapping[str, Any] | None, *, discrete: bool = T
     return make_expert(name, action_type="discrete" if discrete else "continuous")
 
 
-ENV_OPTIONS = ("name", "from_pixels", "frame_size", "frames", "crop", "device")
+ENV_OPTIONS = ("name", "from_pixels", "frame_size", "frames", "crop", "renderer", "device")
 
 
 def env_options(env_cfg: Mapping[str, Any] | None) -> dict[str, Any]:
@@ -335,6 +335,11 @@ def env_options(env_cfg: Mapping[str, Any] | None) -> dict[str, Any]:
         options["frames"] = check_int("env.frames", _get(cfg, "frames", 2), minimum=1)
         crop = cfg.get("crop")
         options["crop"] = tuple(crop) if isinstance(crop, (list, tuple)) else crop
+        renderer = cfg.get("renderer") or "gymnasium"
+        if renderer != "gymnasium":  # the default path keeps its old options (and results)
+            from torchrl_devdagger.envs.cartpole import RENDERERS
+
+            options["renderer"] = check_choice("env.renderer", renderer, RENDERERS)
     if cfg.get("device") is not None:
         options["device"] = cfg["device"]
     return options

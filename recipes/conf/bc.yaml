@@ -14,6 +14,7 @@ env:
   frame_size: 64
   frames: 2
   crop: null               # null: the whole frame | cart: the band holding the cart and pole | [top, left, height, width]
+  renderer: gymnasium      # gymnasium (its pygame renderer) | fast: torch, drawn from the state at frame_size (same geometry)
 device: cpu                # cpu | cuda: where the novice (GP and encoder) lives
 expert:
   name: pid                # pid (the paper's) | pd | lqr

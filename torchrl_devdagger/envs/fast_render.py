@@ -14,8 +14,11 @@ weights, applied as one matrix product. Rows are sampled once per canvas row, as
 rasterizer does, so there is no supersampling factor to tune: the result is the box-filtered
 scene resized with torch's own antialiased-bilinear weights. The painter's order of gymnasium
 (cart, pole, axle, then the track line over everything) is kept by subtracting the covered parts
-of each interval. Per call the work is a few tensor ops over ``[B, rows, frame_size]`` with
-``rows`` about 150, with no Python loop over envs or pixels.
+of each interval. Per call the work is a few tensor ops over ``[rows, B, window]``, where
+``rows`` (about 150) are the canvas rows the batch's cart and pole can touch and ``window`` (about
+10 of 64) the output columns around each cart, then one ``[out rows, rows] @ [rows, B * window]``
+product; there is no Python loop over envs or pixels. Cost per frame: about 50 us in batches of
+64 on one core, against about 3 ms for gymnasium's render + resize.
 """
 from __future__ import annotations
 
@@ -152,7 +155,7 @@ class _Tables:
             else (0, -1)
         )
         i0, i1 = self.small_rows
-        self.left_small = small[:, i0 : i1 + 1].reshape(3 * (i1 + 1 - i0), -1).to(device=device, dtype=torch.float32)
+        self.left_small = small[:, i0 : i1 + 1].reshape(3 * (i1 + 1 - i0), small.shape[2]).to(device=device, dtype=torch.float32)
         self.wy = wy.to(device=device, dtype=torch.float32)  # pole rows, ink k_pole applied after
         self.pole_ink = k_p.to(device=device, dtype=torch.float32)  # [3, 1, 1]
         self.axle_half_w = torch.tensor(_AXLE_HALF_W, device=device, dtype=torch.float32).view(-1, 1)
@@ -200,7 +203,8 @@ def render_cartpole(
         ``states``.
 
     Raises:
-        ValueError: for ``states`` whose last dim is not 4, or a bad ``frame_size`` or ``crop``.
+        ValueError: for ``states`` whose last dim is not 4 or that are not finite, or a bad
+            ``frame_size`` or ``crop``.
 
     Examples:
         >>> frames = render_cartpole(torch.zeros(64, 4))
@@ -222,7 +226,7 @@ def render_cartpole(
     batch = states.shape[:-1]
     states = states.reshape(-1, 4).to(torch.float32)
     n_frames = states.shape[0]
-    frames = tables.background_frame.expand(n_frames, 3, size, size).contiguous()
+    frames = tables.background_frame.expand(n_frames, 3, size, size).clone(memory_format=torch.contiguous_format)
     if n_frames == 0:
         return frames.view(*batch, 3, size, size)
 
@@ -241,6 +245,8 @@ def render_cartpole(
     col_lo = ((cart_u + x_lo) / tables.col_scale - 1.5).floor()
     col_hi = ((cart_u + x_hi) / tables.col_scale + 0.5).ceil()
     y_min, y_max, span = torch.stack([y_lo.min(), y_hi.max(), (col_hi - col_lo).max()]).tolist()
+    if not all(map(math.isfinite, (y_min, y_max, span))):
+        raise ValueError("states with a NaN or infinite x or theta are not allowed: pass finite cart-pole states.")
     cols = int(min(size, max(1, span + 1)))
     col0 = col_lo.clamp(0, size - cols).to(torch.long)  # [B]: first column of each frame's window
 
