@@ -259,11 +259,12 @@ def plot_uncertainty_map(
         (axes[0, 2], error, "|novice mean - expert|"),
     ):
         im = ax.imshow(values.numpy(), origin="lower", extent=extent, aspect="auto", cmap="viridis")
-        bar = fig.colorbar(im, ax=ax, label=label, format="%.3g")
-        bar.ax.yaxis.get_major_formatter().set_useOffset(False)
+        fig.colorbar(im, ax=ax, label=label, format="%.3g")  # no offset text over the title
         lo, hi = float(values.min()), float(values.max())
-        if hi - lo <= 1e-6 * max(abs(hi), 1e-300):  # flat: say so instead of drawing rounding noise
-            ax.text(0.5, 0.5, f"constant: {hi:.3g}", transform=ax.transAxes, ha="center", color="white", fontsize=11)
+        if hi - lo <= 1e-3 * max(abs(hi), 1e-300):  # flat: say so, the colours only show rounding
+            ax.text(0.5, 0.92, f"flat: {hi:.3g} (relative spread {(hi - lo) / max(abs(hi), 1e-300):.1g})",
+                    transform=ax.transAxes, ha="center", color="black", fontsize=10,
+                    bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "none"})
         ax.scatter(s[:, 2].numpy(), s[:, 3].numpy(), s=3, c="white", alpha=0.6)
         ax.set_title(label + " on states [0, 0, theta, theta_dot]")
     for ax in axes[0]:
@@ -409,11 +410,11 @@ def plot_query_rates(series: Mapping[str, Mapping[str, Sequence[float]]], path: 
             kernel = torch.ones(1, 1, window, dtype=rate.dtype) / window
             padded = torch.nn.functional.pad(rate.reshape(1, 1, -1), (window - 1, 0), mode="replicate")
             smooth = torch.nn.functional.conv1d(padded, kernel).reshape(-1)  # trailing mean
-            rate_ax.plot(steps.numpy(), smooth.numpy(), label=label)
+            (line,) = rate_ax.plot(steps.numpy(), smooth.numpy(), label=label)
             threshold = torch.as_tensor(list(s["threshold"]), dtype=torch.float64)
             keep = torch.isfinite(threshold) & (threshold > 0)
             if bool(keep.any()):
-                threshold_ax.plot(steps[keep].numpy(), threshold[keep].numpy(), label=label)
+                threshold_ax.plot(steps[keep].numpy(), threshold[keep].numpy(), label=label, color=line.get_color())
         rate_ax.set_xlabel("collection step")
         rate_ax.set_ylabel(f"query rate (mean over seeds, last {window} batches)")
         rate_ax.set_ylim(-0.02, 1.02)
