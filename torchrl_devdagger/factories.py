@@ -168,6 +168,11 @@ def _gp_options(cfg: Mapping[str, Any]) -> dict[str, Any]:
         warm_fit_iterations=check_int("novice.warm_fit_iterations", _get(cfg, "warm_fit_iterations", 5), minimum=1),
         noise_lower_bound=check_positive("novice.noise_lower_bound", _get(cfg, "noise_lower_bound", 1e-4)),
         fit_subset=None if _get(cfg, "fit_subset") is None else check_int("novice.fit_subset", _get(cfg, "fit_subset"), minimum=16),
+        max_exact_points=(
+            None if _get(cfg, "max_exact_points") is None
+            else check_int("novice.max_exact_points", _get(cfg, "max_exact_points"), minimum=1)
+        ),
+        inducing_points=check_int("novice.inducing_points", _get(cfg, "inducing_points", 512), minimum=1),
     )
 
 

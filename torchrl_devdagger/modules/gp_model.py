@@ -21,7 +21,13 @@ from gpytorch.constraints import GreaterThan, Interval
 from gpytorch.priors import LogNormalPrior
 from linear_operator.utils.cholesky import psd_safe_cholesky
 
-__all__ = ["BatchIndependentExactGP", "make_likelihood", "default_lengthscale_prior", "exact_marginal_log_likelihood"]
+__all__ = [
+    "BatchIndependentExactGP",
+    "make_likelihood",
+    "default_lengthscale_prior",
+    "exact_marginal_log_likelihood",
+    "sgpr_collapsed_bound",
+]
 
 
 def default_lengthscale_prior(input_dim: int) -> LogNormalPrior:
@@ -291,3 +297,61 @@ def exact_marginal_log_likelihood(
         prior_term = prior.log_prob(closure(module))
         res = res + prior_term.view(*prior_term.shape[: res.ndim], -1).sum(dim=-1)
     return res / targets.shape[-1]
+
+
+def sgpr_collapsed_bound(
+    model: BatchIndependentExactGP,
+    inputs: torch.Tensor,
+    targets: torch.Tensor,
+    inducing: torch.Tensor,
+    *,
+    jitter: float | None = None,
+    inducing_jitter: float = 1e-6,
+) -> torch.Tensor:
+    r"""Titsias' collapsed SGPR evidence lower bound per output (plus the priors), divided by ``n``.
+
+    The objective of GPyTorch's :class:`~gpytorch.kernels.InducingPointKernel` under an
+    ``ExactMarginalLogLikelihood``: ``log N(y | m(X), Q + noise I) - tr(K - Q) / (2 noise)`` with
+    ``Q = K_XZ K_ZZ^{-1} K_ZX`` on the inducing inputs ``Z``, plus the log densities of the model's
+    priors, divided by ``n``, shape ``[m]``, differentiable (autograd) w.r.t. the hyperparameters
+    and ``inducing``. ``O(n M^2)``: with ``R`` the kernel over the outputscale ``s``,
+    ``Lm = chol(R_ZZ + inducing_jitter I)``, ``G = Lm^{-1} R_ZX`` and ``B = I + (s / noise) G G^T``.
+
+    Args:
+        model (BatchIndependentExactGP): supplies the kernel, mean, likelihood and priors.
+        inputs (Tensor): ``[n, d]`` standardized training inputs.
+        targets (Tensor): ``[m, n]`` standardized training targets.
+        inducing (Tensor): ``[M, d]`` inducing inputs (standardized units), shared by the outputs.
+        jitter (float, optional): initial jitter of :func:`psd_safe_cholesky` for ``R_ZZ``, used
+            only if its factorization fails.
+        inducing_jitter (float): jitter always added to ``R_ZZ`` (relative to the outputscale).
+    """
+    hp = model.hyperparameters()
+    ls, s, noise = hp["lengthscale"], hp["outputscale"], hp["noise"]
+    m, n = targets.shape
+    M = inducing.shape[0]
+    r = targets - model.mean_module(inputs)  # [m, n]
+    A = inputs.unsqueeze(0) / ls.unsqueeze(-2)  # [m, n, d]
+    Ai = inducing.unsqueeze(0) / ls.unsqueeze(-2)  # [m, M, d]
+    center = A.mean(-2, keepdim=True).detach()  # translation invariance; centring helps rounding
+    A, Ai = A - center, Ai - center
+    sqA, sqI = A.square().sum(-1), Ai.square().sum(-1)
+    Rmn = torch.baddbmm(sqI.unsqueeze(-1) + sqA.unsqueeze(-2), Ai, A.mT, alpha=-2.0).clamp_min(0.0).mul(-0.5).exp()
+    Rmm = torch.baddbmm(sqI.unsqueeze(-1) + sqI.unsqueeze(-2), Ai, Ai.mT, alpha=-2.0).clamp_min(0.0).mul(-0.5).exp()
+    eye = torch.eye(M, dtype=Rmm.dtype, device=Rmm.device)
+    Lm = psd_safe_cholesky(Rmm + inducing_jitter * eye, jitter=jitter)
+    G = torch.linalg.solve_triangular(Lm, Rmn, upper=False)  # [m, M, n]
+    GGt = G @ G.mT
+    beta = (s / noise).view(m, 1, 1)
+    LB = torch.linalg.cholesky(eye + beta * GGt)
+    c = torch.linalg.solve_triangular(LB, G @ r.unsqueeze(-1), upper=False).squeeze(-1)  # [m, M]
+    c = c * (s.sqrt() / noise).view(m, 1)
+    logdet_B = 2.0 * torch.log(torch.diagonal(LB, dim1=-2, dim2=-1)).sum(-1)
+    trace_gap = n * s - s * torch.diagonal(GGt, dim1=-2, dim2=-1).sum(-1)  # tr(K - Q) >= 0
+    res = -0.5 * (
+        n * _LOG_2PI + logdet_B + n * torch.log(noise) + r.square().sum(-1) / noise - c.square().sum(-1) + trace_gap / noise
+    )
+    for _, module, prior, closure, _ in model.named_priors():
+        prior_term = prior.log_prob(closure(module))
+        res = res + prior_term.view(*prior_term.shape[: res.ndim], -1).sum(dim=-1)
+    return res / n

@@ -25,11 +25,13 @@ from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 
 from torchrl_devdagger.modules._exact_predictor import ExactGPPredictor
+from torchrl_devdagger.modules._sparse_predictor import INDUCING_JITTER, SparseGPPredictor, kmeanspp_indices
 from torchrl_devdagger.modules.features import FeatureScaling
 from torchrl_devdagger.modules.gp_model import (
     BatchIndependentExactGP,
     exact_marginal_log_likelihood,
     make_likelihood,
+    sgpr_collapsed_bound,
 )
 
 __all__ = ["GPPolicy", "FitResult", "GPFitWarning"]
@@ -40,6 +42,7 @@ _DATA_BUFFERS = ("train_inputs", "train_targets")  # [capacity, ...]: filled up 
 _ACTION_MAPPINGS = ("identity", "discrete")
 _OBJECTIVES = ("fast", "gpytorch")
 _SUBSET_SEED = 0x5EED_5B5E7  # base seed of the fit_subset draws (combined with num_fits and n)
+_INDUCING_SEED = 0x1_2D0C_5EED  # base seed of the k-means++ choice of the inducing inputs (combined with num_fits and n)
 
 
 class GPFitWarning(UserWarning):
@@ -54,7 +57,7 @@ class FitResult:
         success (bool): whether new hyperparameters were accepted. On failure the previous
             hyperparameters and normalization statistics are in place.
         loss (float): final negative exact marginal log-likelihood per data point (summed over
-            outputs, prior terms included); ``nan`` on failure.
+            outputs, prior terms included; for a sparse GP, the negative SGPR bound); ``nan`` on failure.
         iterations (int): optimizer iterations of the accepted attempt (0 on failure).
         evaluations (int): objective evaluations over all attempts.
         seconds (float): wall-clock time of the whole call.
@@ -229,6 +232,29 @@ class GPPolicy(TensorDictModuleBase):
             (fewer neighbours per point favour smoother functions: longer lengthscales or more noise,
             and the hyperprior weighs ``n / fit_subset`` times more per point); with a few hundred
             points it is typically close to the full-data optimum. None (default): all points.
+            Exact GP only: a sparse fit (``max_exact_points``) uses every point.
+        max_exact_points (int, optional): the largest ``n_data`` handled by the exact GP. With more
+            points (``n_data > max_exact_points``, see :attr:`sparse`) the GP is the sparse SGPR
+            approximation of Titsias (2009) (GPyTorch's :class:`~gpytorch.kernels.InducingPointKernel`
+            model) on ``inducing_points`` inducing inputs ``Z``: :meth:`fit` maximizes the collapsed
+            evidence lower bound (:func:`~torchrl_devdagger.modules.gp_model.sgpr_collapsed_bound`,
+            ``O(n M^2)`` per evaluation, all points, jointly over the same hyperparameters and ``Z``;
+            ``objective`` is ignored), and predictions come from the plain-torch SGPR posterior
+            (:class:`~torchrl_devdagger.modules._sparse_predictor.SparseGPPredictor`: ``O(n M^2)`` cache
+            build, ``O(M^2)`` per predictive variance, whatever ``n``). Keys and std semantics are
+            unchanged (``scale = sqrt(var_f + noise)``, ``latent_scale = sqrt(var_f)``, ``prior_std =
+            sqrt(outputscale + noise)`` of the fitted hyperparameters). ``Z`` is chosen by deterministic
+            k-means++ seeding among the (standardized) training features (seeded from ``num_fits`` and
+            ``n``) at the first sparse fit or cache build, then warm-started by later fits (chosen afresh
+            after a deep-kernel fit, whose features moved); it is stored in feature units in the buffer
+            ``inducing_inputs`` ``[inducing_points, input_dim]`` (``num_inducing`` > 0 once chosen), so
+            ``state_dict()``/:meth:`save` carry it (:meth:`set_data` keeps it: ``policy.num_inducing.zero_()``
+            makes the next fit or cache build choose afresh). :meth:`extend` above the switch updates the sparse
+            cache in ``O(k M^2 + M^3)``; crossing the switch rebuilds it. None (default): always exact
+            (and no inducing buffers: the ``state_dict`` is unchanged). At and below the switch the
+            behaviour is that of ``None``, bit for bit.
+        inducing_points (int): ``M``, the number of inducing inputs of the sparse GP; at most
+            ``max_exact_points``. Defaults to 512.
 
     Examples:
         >>> import torch
@@ -285,6 +311,8 @@ class GPPolicy(TensorDictModuleBase):
         feature_batch_size: int = 1024,
         num_threads: int | str | None = "auto",
         fit_subset: int | None = None,
+        max_exact_points: int | None = None,
+        inducing_points: int = 512,
     ) -> None:
         super().__init__()
         # ---------------------------------------------------------------- argument checks
@@ -306,6 +334,24 @@ class GPPolicy(TensorDictModuleBase):
             raise ValueError(
                 f"GPPolicy(fit_subset={fit_subset!r}): expected None (fit on all points) or an int >= 2 (the number "
                 "of training points whose exact MLL the hyperparameter fits maximize)."
+            )
+        if max_exact_points is not None and (
+            isinstance(max_exact_points, bool) or not isinstance(max_exact_points, int) or max_exact_points < 1
+        ):
+            raise ValueError(
+                f"GPPolicy(max_exact_points={max_exact_points!r}): expected None (always exact) or a positive int "
+                "(the largest number of training points handled by the exact GP; above it, a sparse SGPR GP)."
+            )
+        if isinstance(inducing_points, bool) or not isinstance(inducing_points, int) or inducing_points < 1:
+            raise ValueError(
+                f"GPPolicy(inducing_points={inducing_points!r}): expected a positive int (the number of inducing "
+                "inputs of the sparse GP used above max_exact_points)."
+            )
+        if max_exact_points is not None and inducing_points > max_exact_points:
+            raise ValueError(
+                f"GPPolicy(inducing_points={inducing_points}, max_exact_points={max_exact_points}): inducing_points "
+                "must not exceed max_exact_points (the sparse GP is used only for more points than max_exact_points, "
+                "and its inducing inputs are chosen among the training inputs)."
             )
         if input_normalization not in ("data", "none"):
             raise ValueError(f"GPPolicy(input_normalization={input_normalization!r}): expected 'data' or 'none'.")
@@ -349,6 +395,8 @@ class GPPolicy(TensorDictModuleBase):
         self.feature_batch_size = int(feature_batch_size)
         self.num_threads = num_threads
         self.fit_subset = None if fit_subset is None else int(fit_subset)
+        self.max_exact_points = None if max_exact_points is None else int(max_exact_points)
+        self.inducing_points = int(inducing_points)
 
         self.in_keys = in_keys
         self.loc_key = unravel_key(loc_key)
@@ -400,6 +448,8 @@ class GPPolicy(TensorDictModuleBase):
             "feature_batch_size": self.feature_batch_size,
             "num_threads": num_threads,
             "fit_subset": self.fit_subset,
+            "max_exact_points": self.max_exact_points,
+            "inducing_points": self.inducing_points,
         }
 
         # ---------------------------------------------------------------- submodules
@@ -453,10 +503,15 @@ class GPPolicy(TensorDictModuleBase):
             "target_std", torch.full((action_dim,), 1.0 if target_scale is None else float(target_scale), dtype=f64)
         )
         self.register_buffer("num_fits", torch.zeros((), dtype=torch.long))
+        if self.max_exact_points is not None:
+            # sparse mode (n_data > max_exact_points): the inducing inputs in feature units (before
+            # standardization, so refits with new statistics keep them), valid when num_inducing > 0
+            self.register_buffer("inducing_inputs", torch.zeros(self.inducing_points, input_dim, dtype=f64))
+            self.register_buffer("num_inducing", torch.zeros((), dtype=torch.long))
 
         # ---------------------------------------------------------------- caches
         self._data_version = 0
-        self._predictor: ExactGPPredictor | None = None
+        self._predictor: ExactGPPredictor | SparseGPPredictor | None = None
         self._cache_key: tuple | None = None
         self._cache_values: list[torch.Tensor] = []
         self._watched = False
@@ -466,6 +521,7 @@ class GPPolicy(TensorDictModuleBase):
         self.cache_appends = 0  # how many of those were O(n^2) appends after extend()
         self._feature_checked = False
         self._append_key: tuple | None = None
+        self._sparse_inducing: nn.Parameter | None = None  # the inducing inputs being optimized by a sparse fit
         self.last_fit: FitResult | None = None
         if device is not None:
             self.to(device)
@@ -480,6 +536,11 @@ class GPPolicy(TensorDictModuleBase):
     def n_data(self) -> int:
         """Number of stored training points."""
         return int(self.num_data)
+
+    @property
+    def sparse(self) -> bool:
+        """Whether the GP is the sparse SGPR approximation: ``max_exact_points`` is set and ``n_data > max_exact_points``."""
+        return self.max_exact_points is not None and int(self.num_data) > self.max_exact_points
 
     @property
     def obs_shape(self) -> tuple[int, ...] | None:
@@ -755,7 +816,21 @@ class GPPolicy(TensorDictModuleBase):
         self._predictor = None
         self._watched = False
 
-    def _get_predictor(self) -> ExactGPPredictor:
+    def _init_inducing(self, F: torch.Tensor) -> None:
+        """Chooses ``inducing_points`` of the training features ``F`` ``[n, d]`` (feature units) as inducing inputs.
+
+        k-means++ seeding on the standardized features, deterministic: a ``torch.Generator`` seeded from a
+        fixed seed, ``num_fits`` and ``n`` (so a resumed run chooses what the original would have).
+        """
+        n = F.shape[0]
+        Z = (F - self.input_mean) / self.input_std
+        seed = _INDUCING_SEED + 1_000_003 * int(self.num_fits) + n
+        idx = kmeanspp_indices(Z, self.inducing_points, seed).to(F.device)
+        with torch.no_grad():
+            self.inducing_inputs.copy_(F[idx])
+            self.num_inducing.fill_(self.inducing_points)
+
+    def _get_predictor(self) -> ExactGPPredictor | SparseGPPredictor:
         if self._predictor is not None and self._cache_is_valid():
             return self._predictor
         return self._rebuild_cache()
@@ -766,10 +841,10 @@ class GPPolicy(TensorDictModuleBase):
             return 1 if size <= small else None
         return threads
 
-    def _rebuild_cache(self, features: torch.Tensor | None = None) -> ExactGPPredictor:
+    def _rebuild_cache(self, features: torch.Tensor | None = None) -> ExactGPPredictor | SparseGPPredictor:
         return _call_with_threads(self._threads_for(int(self.num_data), 512), self._rebuild_cache_impl, features)
 
-    def _rebuild_cache_impl(self, features: torch.Tensor | None = None) -> ExactGPPredictor:
+    def _rebuild_cache_impl(self, features: torch.Tensor | None = None) -> ExactGPPredictor | SparseGPPredictor:
         """Builds the prediction cache; ``features`` (``[n_data, input_dim]``, the current eval-mode
         features of the training set, e.g. just computed by a deep-kernel fit) skips their recomputation."""
         if not self._watched:
@@ -781,6 +856,7 @@ class GPPolicy(TensorDictModuleBase):
             and self._append_key is not None
             and self._state_key() == self._append_key
             and self._gp_values_unchanged()
+            and isinstance(predictor, SparseGPPredictor) == self.sparse  # never across max_exact_points
         ):
             n0, n1 = predictor.n, int(self.num_data)
             with torch.no_grad():
@@ -798,8 +874,24 @@ class GPPolicy(TensorDictModuleBase):
             hp = {k: v.detach() for k, v in self.gp.hyperparameters().items()}
             jitter = self.jitter_levels[0]
             last_error = None
+            sparse = self.sparse
+            if sparse and int(self.num_inducing) == 0:  # past the switch without a sparse fit yet
+                self._init_inducing(F)
             for jitter in self.jitter_levels:
                 try:
+                    if sparse:
+                        predictor = SparseGPPredictor(
+                            F,
+                            self.train_targets[:n_data],
+                            self.inducing_inputs,
+                            input_mean=self.input_mean,
+                            input_std=self.input_std,
+                            target_mean=self.target_mean,
+                            target_std=self.target_std,
+                            jitter=jitter,
+                            **hp,
+                        )
+                        break
                     predictor = ExactGPPredictor(
                         F,
                         self.train_targets[:n_data],
@@ -815,7 +907,9 @@ class GPPolicy(TensorDictModuleBase):
                     last_error = err
             else:  # pragma: no cover
                 raise RuntimeError(
-                    f"GPPolicy: the kernel matrix of the {n_data} training points is not positive definite even "
+                    f"GPPolicy: the kernel matrix of the {n_data} training points"
+                    + (f" ({self.inducing_points} inducing inputs, sparse GP)" if sparse else "")
+                    + " is not positive definite even "
                     f"with jitter {self.jitter_levels[-1]:g} ({last_error}). Increase noise_lower_bound or remove "
                     "duplicated points."
                 )
@@ -1002,7 +1096,9 @@ class GPPolicy(TensorDictModuleBase):
         )
 
     def _fit_size(self, n: int) -> int:
-        """Number of points whose MLL a hyperparameter fit on ``n`` points maximizes (``fit_subset`` or ``n``)."""
+        """Number of points whose MLL a hyperparameter fit on ``n`` points maximizes (``fit_subset`` or ``n``; ``n`` for a sparse GP)."""
+        if self.max_exact_points is not None and n > self.max_exact_points:
+            return n  # the SGPR bound uses every point
         return n if self.fit_subset is None else min(n, self.fit_subset)
 
     def fit_subset_indices(self, n: int | None = None) -> torch.Tensor | None:
@@ -1090,10 +1186,25 @@ class GPPolicy(TensorDictModuleBase):
                 getattr(self, name).copy_(val)
             Z = (F - x_mean) / x_std
             Yt = ((Y - y_mean) / y_std).T.contiguous()
-            # subset of data: the statistics above (and the posterior) use all n points, the MLL only these
-            subset = self.fit_subset_indices(n)
-            if subset is not None:
-                Z, Yt = Z[subset], Yt[:, subset].contiguous()
+            sparse = self.sparse
+            if sparse:
+                # SGPR: the collapsed bound on all n points (fit_subset is not used), jointly over the
+                # hyperparameters and the inducing inputs (standardized units while optimizing)
+                subset = None
+                old_inducing = (self.inducing_inputs.clone(), self.num_inducing.clone())
+                if features is not None or int(self.num_inducing) == 0:
+                    # first sparse fit, or new features (deep kernel): choose the inducing inputs afresh
+                    self._init_inducing(F)
+                inducing = nn.Parameter(((self.inducing_inputs - x_mean) / x_std).clone())
+                self._sparse_inducing = inducing
+                params = params + [inducing]
+                snapshot = snapshot + [inducing.detach().clone()]
+                objective = "sparse"
+            else:
+                # subset of data: the statistics above (and the posterior) use all n points, the MLL only these
+                subset = self.fit_subset_indices(n)
+                if subset is not None:
+                    Z, Yt = Z[subset], Yt[:, subset].contiguous()
         start = [p.detach().clone() for p in params]
         self.gp.set_train_data(Z, Yt, strict=False)
 
@@ -1120,6 +1231,7 @@ class GPPolicy(TensorDictModuleBase):
                     break
         finally:
             self.gp.eval()
+            self._sparse_inducing = None
 
         seconds = time.perf_counter() - t0
         if accepted is None:
@@ -1127,6 +1239,9 @@ class GPPolicy(TensorDictModuleBase):
             with torch.no_grad():
                 for name, val in zip(stats_names, old_stats):
                     getattr(self, name).copy_(val)
+                if sparse:
+                    self.inducing_inputs.copy_(old_inducing[0])
+                    self.num_inducing.copy_(old_inducing[1])
             msg = (
                 "GPPolicy.fit() failed: " + "; ".join(messages) + ". The previous hyperparameters and normalization "
                 "statistics were restored (predictions use them with the current data); the next fit() tries again."
@@ -1135,9 +1250,13 @@ class GPPolicy(TensorDictModuleBase):
             result = FitResult(False, float("nan"), 0, evaluations[0], seconds, msg, None, None, n)
         else:
             opt_name, jitter, loss, iters = accepted
+            if sparse:
+                with torch.no_grad():
+                    self.inducing_inputs.copy_(inducing.detach() * x_std + x_mean)
             msg = (
                 f"{opt_name}: {iters} iterations ({evaluations[0]} evaluations), loss {loss:.6g}"
                 + (f" (MLL of a random subset of {Z.shape[0]} of {n} points)" if subset is not None else "")
+                + (f" (sparse GP: SGPR bound, {self.inducing_points} inducing inputs, {n} points)" if sparse else "")
                 + (", converged" if (opt_name == "lbfgs" and iters < iterations) else ", iteration limit reached")
             )
             if messages:
@@ -1192,7 +1311,12 @@ class GPPolicy(TensorDictModuleBase):
                 p.copy_(v)
 
     def _loss(self, Z: torch.Tensor, Yt: torch.Tensor, jitter: float, objective: str) -> torch.Tensor:
-        """Negative exact MLL per data point, summed over outputs."""
+        """Negative exact MLL (or, ``objective="sparse"``, SGPR bound) per data point, summed over outputs."""
+        if objective == "sparse":
+            bound = sgpr_collapsed_bound(
+                self.gp, Z, Yt, self._sparse_inducing, jitter=jitter, inducing_jitter=INDUCING_JITTER
+            )
+            return -bound.sum()
         if objective == "fast":
             return -exact_marginal_log_likelihood(self.gp, Z, Yt, jitter=jitter).sum()
         mll = gpytorch.mlls.ExactMarginalLogLikelihood(self.gp.likelihood, self.gp)
@@ -1297,6 +1421,10 @@ class GPPolicy(TensorDictModuleBase):
                     f"in this module: construct the module with the same capacity (state_dict capacity "
                     f"{incoming.shape[0]}, this module {self.capacity}) and observation shape."
                 )
+        if self.max_exact_points is not None:
+            for name in ("inducing_inputs", "num_inducing"):
+                if prefix + name not in state_dict:  # written without max_exact_points: nothing chosen yet
+                    state_dict[prefix + name] = torch.zeros_like(getattr(self, name))
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)
         self._data_version += 1
         self._watched = False

@@ -17,6 +17,8 @@ capacity: 5000
 fit_iterations: 50
 warm_fit_iterations: 50
 fit_subset: null             # hyperparameter fits on all points (the posterior always uses all of them)
+max_exact_points: null       # null: always the exact GP | an int: above that many points, a sparse SGPR GP (O(n M^2) fit/cache, O(M^2) per query)
+inducing_points: 512         # M, inducing inputs of the sparse GP (k-means++ seeded from the data, then fitted); <= max_exact_points
 pixels:                      # overrides for a visual novice (env.from_pixels=true): the GP lives on the encoder's latents
   mean: constant             # the latent has no fixed sign convention: no odd linear mean
   mean_bias: true
