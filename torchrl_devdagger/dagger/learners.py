@@ -192,9 +192,12 @@ class GPLearner(NoviceLearner):
     _DATA_BUFFERS = ("train_inputs", "train_targets")
 
     def state_dict(self) -> dict[str, Any]:
-        n = self.module.n_data
-        module = {k: v[:n].clone() if k in self._DATA_BUFFERS else v for k, v in self.module.state_dict().items()}
-        return {"module": module, "data_rows": n, "feature_fit_size": self._feature_fit_size}
+        state = {"module": self.module.state_dict(), "feature_fit_size": self._feature_fit_size}
+        n = getattr(self.module, "n_data", None)
+        if n is not None:  # a GPPolicy
+            state["module"] = {k: v[:n].clone() if k in self._DATA_BUFFERS else v for k, v in state["module"].items()}
+            state["data_rows"] = int(n)
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         module = dict(state["module"])
