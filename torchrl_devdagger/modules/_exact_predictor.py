@@ -20,7 +20,7 @@ import math
 import torch
 from linear_operator.utils.cholesky import psd_safe_cholesky
 
-__all__ = ["ExactGPPredictor"]
+__all__ = ["ExactGPPredictor", "cached_tensor_bytes"]
 
 #: GPyTorch's smallest variance for float64 (``gpytorch.settings.min_variance``), in standardized units.
 _MIN_VARIANCE = 1e-10
@@ -261,9 +261,14 @@ class ExactGPPredictor:
 
     def memory_bytes(self) -> int:
         """Bytes held by the cached tensors (dominated by the ``m * n^2`` Cholesky factor)."""
-        seen, total = set(), 0
-        for v in vars(self).values():
-            if isinstance(v, torch.Tensor) and v.untyped_storage().data_ptr() not in seen:
-                seen.add(v.untyped_storage().data_ptr())
-                total += v.untyped_storage().nbytes()
-        return total
+        return cached_tensor_bytes(self)
+
+
+def cached_tensor_bytes(obj: object) -> int:
+    """Bytes of the distinct tensor storages held as attributes of ``obj``."""
+    seen, total = set(), 0
+    for v in vars(obj).values():
+        if isinstance(v, torch.Tensor) and v.untyped_storage().data_ptr() not in seen:
+            seen.add(v.untyped_storage().data_ptr())
+            total += v.untyped_storage().nbytes()
+    return total

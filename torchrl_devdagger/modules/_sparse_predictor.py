@@ -21,7 +21,7 @@ import math
 import torch
 from linear_operator.utils.cholesky import psd_safe_cholesky
 
-from torchrl_devdagger.modules._exact_predictor import _MIN_VARIANCE
+from torchrl_devdagger.modules._exact_predictor import _MIN_VARIANCE, cached_tensor_bytes
 
 __all__ = ["SparseGPPredictor", "INDUCING_JITTER", "kmeanspp_indices"]
 
@@ -224,9 +224,4 @@ class SparseGPPredictor:
 
     def memory_bytes(self) -> int:
         """Bytes held by the cached tensors (``O(m M^2)``, independent of ``n``)."""
-        seen, total = set(), 0
-        for v in vars(self).values():
-            if isinstance(v, torch.Tensor) and v.untyped_storage().data_ptr() not in seen:
-                seen.add(v.untyped_storage().data_ptr())
-                total += v.untyped_storage().nbytes()
-        return total
+        return cached_tensor_bytes(self)

@@ -879,22 +879,12 @@ class GPPolicy(TensorDictModuleBase):
                 self._init_inducing(F)
             for jitter in self.jitter_levels:
                 try:
-                    if sparse:
-                        predictor = SparseGPPredictor(
-                            F,
-                            self.train_targets[:n_data],
-                            self.inducing_inputs,
-                            input_mean=self.input_mean,
-                            input_std=self.input_std,
-                            target_mean=self.target_mean,
-                            target_std=self.target_std,
-                            jitter=jitter,
-                            **hp,
-                        )
-                        break
-                    predictor = ExactGPPredictor(
+                    # the sparse predictor takes the inducing inputs after the data
+                    predictor_cls, extra = (SparseGPPredictor, (self.inducing_inputs,)) if sparse else (ExactGPPredictor, ())
+                    predictor = predictor_cls(
                         F,
                         self.train_targets[:n_data],
+                        *extra,
                         input_mean=self.input_mean,
                         input_std=self.input_std,
                         target_mean=self.target_mean,
