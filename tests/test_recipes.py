@@ -1,12 +1,10 @@
-"""The recipes, end to end with tiny overrides, their config checks, and kill-and-resume."""
+"""The recipes, end to end with tiny overrides, and their config checks (kill-and-resume: test_kill_resume.py)."""
 from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -103,35 +101,3 @@ def test_recipe_end_to_end(tmp_path, recipe, extra):
         assert results["expert_labels"] == 90, "vanilla DAgger labels every visited state"
     if recipe == "bc":
         assert results["expert_labels"] == 60 and results["train"]["expert_steps"] == 60
-
-
-@pytest.mark.slow
-def test_killed_run_resumes_to_the_same_result(tmp_path):
-    overrides = ["collector.total_frames=600", "collector.refit_every=30", "gate.std=latent"]
-    reference = _run("devdagger", tmp_path / "reference", *overrides)
-    assert reference.returncode == 0, reference.stderr[-3000:]
-
-    run_dir = tmp_path / "killed"
-    cmd = [sys.executable, str(ROOT / "recipes/devdagger/devdagger.py"), *TINY, *overrides, f"hydra.run.dir={run_dir}"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    checkpoint = run_dir / "checkpoint" / "checkpoint.pt"
-    deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None:
-        try:
-            if torch.load(checkpoint, weights_only=True)["result"]["frames"] >= 150:
-                break
-        except (FileNotFoundError, RuntimeError, EOFError):
-            pass  # not written yet, or being replaced
-        time.sleep(0.05)
-    assert proc.poll() is None, "the run finished before it could be killed"
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert not (run_dir / "results.json").exists()
-
-    resumed = _run("devdagger", tmp_path / "unused", *overrides, f"resume={run_dir}")
-    assert resumed.returncode == 0, resumed.stderr[-3000:]
-    expected = json.loads((tmp_path / "reference" / "results.json").read_text())
-    got = json.loads((run_dir / "results.json").read_text())
-    assert got["expert_labels"] == expected["expert_labels"]
-    assert got["train"]["labels_per_batch"] == expected["train"]["labels_per_batch"]
-    assert got["novice"] == expected["novice"]

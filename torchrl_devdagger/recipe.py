@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -16,7 +17,7 @@ from typing import Any
 import torch
 
 from torchrl_devdagger.dagger import DAggerTrainer, GPLearner
-from torchrl_devdagger.dagger.trainer import BATCHED_RESUME_ERROR, collection_batch
+from torchrl_devdagger.dagger.trainer import BATCHED_RESUME_ERROR, WORKERS_RESUME_ERROR, collection_batch
 from torchrl_devdagger.evaluation import EvalStats, evaluate_policy
 from torchrl_devdagger.evaluation.curve import LearningCurve, curve_frames
 from torchrl_devdagger.factories import (
@@ -32,8 +33,10 @@ from torchrl_devdagger.factories import (
     make_learner,
     make_protocol,
     make_training_env,
+    make_training_env_fns,
     num_envs_option,
     training_env_seeds,
+    workers_options,
 )
 
 __all__ = ["run_recipe", "run_diagnostics", "eval_seeds", "make_logger", "format_table", "hydra_entry_point"]
@@ -160,31 +163,41 @@ def run_recipe(cfg: Mapping[str, Any], run_dir: str | Path, *, resume: bool = Fa
     protocol = make_protocol(cfg["protocol"])
     collector_cfg = cfg.get("collector", {}) or {}
     num_envs = num_envs_option(collector_cfg)  # > 1: a fleet of envs sharing the expert
+    workers = workers_options(collector_cfg)  # > 1 worker, or ray: TorchRL's multi-process / Ray collector
+    if resume and workers["num_workers"] > 1:
+        raise ValueError(WORKERS_RESUME_ERROR)
     if resume and num_envs > 1:
         raise ValueError(BATCHED_RESUME_ERROR)
+    in_process = workers["num_workers"] == 1 and workers["backend"] == "multiprocessing"
+    all_envs = num_envs * workers["num_workers"]
     total_frames, refit_every = collection_budget(cfg, protocol)
     device = cfg.get("device") or "cpu"
     input_key = novice_input_key(cfg.get("env"))
 
-    # make env, expert, gate, novice, dataset, logger
-    expert = make_expert_from_config(cfg.get("expert"))
-    gate = make_gate_from_config(cfg.get("gate", {}), seed=seed)
-    env = make_training_env(
-        cfg.get("env"), protocol, expert, gate, seed=seed,
+    # make env (with expert and gate), or one env factory per worker; novice, dataset, logger
+    env_kwargs = dict(
         execute_expert=bool(collector_cfg.get("execute_expert", True)),
         random_action_prob=float(collector_cfg.get("random_action_prob") or 0.0),
         num_envs=num_envs,
     )
+    if in_process:
+        expert = make_expert_from_config(cfg.get("expert"))
+        gate = make_gate_from_config(cfg.get("gate", {}), seed=seed)
+        env = make_training_env(cfg.get("env"), protocol, expert, gate, seed=seed, **env_kwargs)
+    else:
+        env = make_training_env_fns(cfg.get("env"), protocol, cfg.get("expert"), cfg.get("gate", {}), seed=seed,
+                                    num_workers=workers["num_workers"], **env_kwargs)
     learner = make_learner(cfg.get("novice", {}), env_cfg=cfg.get("env"), encoder_cfg=cfg.get("encoder"), device=device, seed=seed)
     pairs_key = getattr(learner, "pairs_key", None)
     dataset = make_dataset(cfg.get("dataset"), input_key=input_key, total_frames=total_frames,
-                           extra_keys=(pairs_key,) if pairs_key is not None else ())
+                           extra_keys=(pairs_key,) if pairs_key is not None else (),
+                           learner=learner, labels_between_refits=all_envs * -(-refit_every // all_envs))
     logger = make_logger(cfg.get("logger"), run_dir)
     make_eval_env = make_eval_env_fn(cfg.get("env"), protocol)
     seeds = eval_seeds(seed, protocol.eval_episodes)
     callbacks = []
     if evaluation["curve_points"]:
-        at = curve_frames(evaluation["curve_points"], total_frames, collection_batch(total_frames, refit_every, num_envs))
+        at = curve_frames(evaluation["curve_points"], total_frames, collection_batch(total_frames, refit_every, all_envs))
         curve_seeds = eval_seeds(seed, evaluation["curve_episodes"])
         callbacks.append(LearningCurve(make_eval_env, curve_seeds, protocol.max_steps, at))
 
@@ -193,6 +206,7 @@ def run_recipe(cfg: Mapping[str, Any], run_dir: str | Path, *, resume: bool = Fa
         env, learner, dataset,
         total_frames=total_frames, refit_every=refit_every, input_key=input_key,
         policy_device=device if device != "cpu" else None, logger=logger, run_dir=run_dir, progress=bool(cfg.get("progress", True)), resume=resume, callbacks=callbacks,
+        backend=workers["backend"], ray_init_config=workers["ray_init_config"],
     )
     start = time.perf_counter()
     train = trainer.train()
@@ -232,7 +246,9 @@ def run_recipe(cfg: Mapping[str, Any], run_dir: str | Path, *, resume: bool = Fa
             "labels_per_batch": train.labels_per_batch,
             # the fleet (collector.num_envs): per-env figures, each list summing to its total
             "num_envs": train.num_envs,
-            "env_seeds": training_env_seeds(seed, num_envs),
+            "num_workers": workers["num_workers"],
+            "backend": "in-process" if in_process else workers["backend"],
+            "env_seeds": training_env_seeds(seed, all_envs),
             "labels_per_env": train.labels_per_env,
             "novice_steps_per_env": train.novice_steps_per_env,
             "novice_share_per_env": train.novice_share_per_env(),
@@ -246,7 +262,7 @@ def run_recipe(cfg: Mapping[str, Any], run_dir: str | Path, *, resume: bool = Fa
     }
     if isinstance(learner, GPLearner):
         results["calibration"] = run_diagnostics(cfg, protocol, learner, dataset, run_dir, seed=seed)
-        learner.module.save(run_dir / "novice.pt")
+        learner.module.save(run_dir / "novice.pt")  # atomic: a temporary file, then a rename
         results["novice_hyperparameters"] = {
             "outputscale": learner.module.outputscale.tolist(),
             "noise": learner.module.noise.tolist(),
@@ -254,13 +270,24 @@ def run_recipe(cfg: Mapping[str, Any], run_dir: str | Path, *, resume: bool = Fa
             "prior_std": learner.module.prior_std.tolist(),
         }
     else:
-        torch.save(learner.module.state_dict(), run_dir / "novice.pt")
-    (run_dir / "results.json").write_text(json.dumps(results, indent=2))
+        _write_atomically(run_dir / "novice.pt", lambda path: torch.save(learner.module.state_dict(), path))
+    # results.json last, and whole: its presence marks a finished run (jobs.run_job reuses it)
+    _write_atomically(run_dir / "results.json", lambda path: path.write_text(json.dumps(results, indent=2)))
     if logger is not None:
         for name, s in stats.items():
             logger.log_scalar(f"eval/{name}_balanced_duration", s.mean_balanced_duration, step=train.frames)
-    env.close(raise_if_closed=False)  # the collector may have closed it (a SerialEnv refuses a second close)
+    if in_process:
+        env.close(raise_if_closed=False)  # the collector may have closed it (a SerialEnv refuses a second close)
     return results
+
+
+def _write_atomically(path: Path, write) -> None:
+    """``write(tmp)`` then an atomic rename to ``path``: a kill leaves the old file or the new one, never half of one."""
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
 
 
 def hydra_entry_point(config_name: str, config_dir: str | Path) -> None:

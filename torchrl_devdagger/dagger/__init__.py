@@ -1,6 +1,7 @@
 """The DAgger loop: expert-query transform, gates, aggregated dataset, novice learners, trainer."""
 from torchrl_devdagger.dagger.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from torchrl_devdagger.dagger.dataset import LABEL_MODES, LabelledReplayBuffer
+from torchrl_devdagger.dagger.collectors import BACKENDS, make_collector, sync_policy
+from torchrl_devdagger.dagger.dataset import LABEL_MODES, WHEN_FULL, LabelledReplayBuffer, LowestStdWriter
 from torchrl_devdagger.dagger.gates import (
     GATES,
     AlwaysQuery,
@@ -31,6 +32,7 @@ from torchrl_devdagger.dagger.trainer import DAggerTrainer, TrainResult, find_qu
 __all__ = [
     "ActionFromLoc",
     "AlwaysQuery",
+    "BACKENDS",
     "BetaMixtureGate",
     "CheckpointError",
     "DAggerTrainer",
@@ -38,11 +40,15 @@ __all__ = [
     "ExpertQueryTransform",
     "FleetGate",
     "GATES",
+    "WHEN_FULL",
+    "make_collector",
+    "sync_policy",
     "GPLearner",
     "Gate",
     "GateDecision",
     "LABEL_MODES",
     "LabelledReplayBuffer",
+    "LowestStdWriter",
     "MLPLearner",
     "NeverQuery",
     "NoviceLearner",

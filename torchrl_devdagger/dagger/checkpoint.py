@@ -1,8 +1,12 @@
 """Atomic, code-free checkpoints, and the runtime state of a gymnasium env that makes resume exact."""
 from __future__ import annotations
 
+import io
+import json
+import math
 import os
 import pickle
+import re
 import shutil
 import warnings
 from pathlib import Path
@@ -14,6 +18,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 
 __all__ = [
     "CheckpointError",
+    "UnsafeCheckpointError",
     "save_checkpoint",
     "load_checkpoint",
     "gym_env_state",
@@ -21,13 +26,25 @@ __all__ = [
 ]
 
 _FILE = "checkpoint.pt"
+_COMPLETE = "COMPLETE"  # written last into checkpoint.tmp/: the new checkpoint is whole
+_PICKLE_SUFFIXES = (".pkl", ".pickle")  # read with pickle.load by torchrl / tensordict (prefetch.pkl, other.pickle)
+_TORCH_SUFFIXES = (".pt", ".t", ".pth")  # read with torch.load (a replay buffer's transform.t)
 
 
 class CheckpointError(RuntimeError):
     """A checkpoint file is missing, truncated, corrupted or not a checkpoint of this project."""
 
 
-def _fsync_dir(path: Path) -> None:
+class UnsafeCheckpointError(CheckpointError):
+    """A file of a checkpoint folder would run code when loaded: the run folder is refused outright.
+
+    Unlike a truncated or corrupted checkpoint, this does not fall back to ``checkpoint.prev/``:
+    a run folder holding pickled code has been tampered with (or written by something else).
+    """
+
+
+def _fsync_path(path: Path) -> None:
+    """fsyncs a file or a folder (best effort: a file system that cannot is skipped)."""
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:
@@ -40,14 +57,19 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+_fsync_dir = _fsync_path
+
+
 def save_checkpoint(directory: str | Path, state: dict[str, Any], *, extra_dirs: dict[str, Any] | None = None) -> Path:
     """Writes ``state`` atomically to ``directory/checkpoint/`` and keeps the previous one.
 
     The new checkpoint is written to ``checkpoint.tmp/`` (``torch.save`` of tensors and plain
-    Python values, fsynced), then ``checkpoint/`` becomes ``checkpoint.prev/`` and the new one
-    takes its place with ``os.replace``: a kill at any point leaves a complete ``checkpoint/`` or
-    ``checkpoint.prev/``. ``extra_dirs`` maps sub-folder names to callables writing into a path
-    (e.g. a replay buffer's ``dumps``).
+    Python values, then the ``extra_dirs``, all fsynced, then a ``COMPLETE`` marker), then
+    ``checkpoint/`` becomes ``checkpoint.prev/`` and the new one takes its place with
+    ``os.replace``: a kill at any point leaves a complete ``checkpoint/``, or (between the two
+    renames) a ``checkpoint.prev/`` and a ``COMPLETE`` ``checkpoint.tmp/`` that
+    :func:`load_checkpoint` puts in place. ``extra_dirs`` maps sub-folder names to callables
+    writing into a path (e.g. a replay buffer's ``dumps``).
     """
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -61,14 +83,207 @@ def save_checkpoint(directory: str | Path, state: dict[str, Any], *, extra_dirs:
         os.fsync(file.fileno())
     for name, writer in (extra_dirs or {}).items():
         writer(tmp / name)
+        _fsync_tree(tmp / name)
+    with open(tmp / _COMPLETE, "w") as file:
+        file.write("complete\n")
+        file.flush()
+        os.fsync(file.fileno())
     _fsync_dir(tmp)
     if current.exists():
         if previous.exists():
             shutil.rmtree(previous)
         os.replace(current, previous)
-    os.replace(tmp, current)
+    # A kill here leaves checkpoint.prev/ and a COMPLETE checkpoint.tmp/ but no checkpoint/:
+    # load_checkpoint finishes the commit (see _finish_interrupted_save).
+    _commit(tmp, current)
     _fsync_dir(directory)
     return current
+
+
+def _fsync_tree(path: Path) -> None:
+    """fsyncs the files and folders that a writer of ``extra_dirs`` left under ``path``."""
+    if not path.exists():
+        return
+    for root, _, files in os.walk(path):
+        for name in files:
+            _fsync_path(Path(root) / name)
+        _fsync_dir(Path(root))
+
+
+def _commit(tmp: Path, current: Path) -> None:
+    try:
+        os.replace(tmp, current)
+    except FileNotFoundError:
+        if not current.exists():
+            raise
+        # a concurrent load_checkpoint finished this commit already
+
+
+def _finish_interrupted_save(directory: Path) -> None:
+    """Completes a save killed between its two renames (no ``checkpoint/``, a whole ``checkpoint.tmp/``)."""
+    tmp, current = directory / "checkpoint.tmp", directory / "checkpoint"
+    if current.exists() or not (tmp / _COMPLETE).is_file():
+        return
+    _refuse_code(tmp)
+    try:
+        _load_one(tmp)
+    except CheckpointError as err:
+        warnings.warn(f"Ignoring the interrupted checkpoint write {tmp}: {err}", stacklevel=3)
+        return
+    try:
+        _commit(tmp, current)
+        _fsync_dir(directory)
+    except OSError as err:  # e.g. a read-only run folder: fall back to checkpoint.prev/
+        warnings.warn(f"Cannot finish the interrupted checkpoint write {tmp} -> {current}: {err}", stacklevel=3)
+        return
+    warnings.warn(
+        f"A kill interrupted the last checkpoint write of {directory} after it was complete: "
+        f"{tmp.name}/ became {current.name}/.",
+        stacklevel=3,
+    )
+
+
+class _NoGlobals(pickle.Unpickler):
+    """Unpickles plain values only: any class or function named by the pickle stops it."""
+
+    def find_class(self, module: str, name: str):
+        raise _PickledCode(f"{module}.{name}")
+
+    def persistent_load(self, pid):
+        raise _PickledCode(f"persistent id {pid!r}")
+
+
+class _PickledCode(Exception):
+    pass
+
+
+def _refuse_code(path: Path) -> None:
+    """Raises :class:`UnsafeCheckpointError` if a file under ``path`` would run code when loaded.
+
+    ``checkpoint.pt`` itself is read with ``torch.load(weights_only=True)`` (see :func:`_load_one`).
+    The other files are those of ``extra_dirs`` (a replay buffer's dump): torchrl's
+    ``ReplayBuffer.loads`` reads ``prefetch.pkl`` with ``pickle.load``, tensordict's
+    ``load_memmap`` reads any ``other.pickle`` with ``pickle.load``, and ``transform.t`` with
+    ``torch.load``. A pickle is accepted only if it names no class or function (so ``pickle.load``
+    of it cannot call anything), a torch file only if ``torch.load(weights_only=True)`` reads it.
+    """
+    if not path.is_dir():
+        return
+    for file in sorted(path.rglob("*")):
+        if not file.is_file() or file == path / _FILE:
+            continue
+        if file.name.endswith(_PICKLE_SUFFIXES):
+            try:
+                data = file.read_bytes()
+                _NoGlobals(io.BytesIO(data)).load()
+            except _PickledCode as err:
+                raise UnsafeCheckpointError(
+                    f"Refusing to load the checkpoint folder {path}: {file} is a pickle that names {err} "
+                    "(a class or function), so unpickling it (torchrl's ReplayBuffer.loads and tensordict's "
+                    "load_memmap use pickle.load) could run code from the file. This project never writes "
+                    "such a file: the run folder was tampered with or written by something else."
+                ) from None
+            except Exception:  # truncated or not a pickle, with no code before the damage: _check_extra_dirs reports it
+                continue
+        elif file.name.endswith(_TORCH_SUFFIXES):
+            try:
+                torch.load(file, weights_only=True, map_location="cpu")
+            except pickle.UnpicklingError as err:
+                raise UnsafeCheckpointError(
+                    f"Refusing to load the checkpoint folder {path}: {file} holds objects other than tensors "
+                    f"and plain values (torch.load(weights_only=True) rejected it: {_gist(err, 200)}), "
+                    "and it would be read with torch.load."
+                ) from None
+            except Exception:
+                continue
+
+
+def _check_extra_dirs(path: Path, state: dict[str, Any]) -> None:
+    """Raises :class:`CheckpointError` if the files beside ``checkpoint.pt`` are incomplete or corrupted.
+
+    Every ``*.json`` must parse, every pickle and torch file must load (code-free, see
+    :func:`_refuse_code`); every tensor a ``meta.json`` of a memory-mapped tensordict lists
+    must have its file, at least as long as the tensor (tensordict skips a missing file and maps a
+    short one, which reads zeros or crashes with SIGBUS); a replay-buffer dump must hold the
+    files that ``ReplayBuffer.loads`` reads; each memory-mapped tensordict must load with
+    ``allow_pickle=False``.
+    """
+    from tensordict import TensorDict
+
+    for file in sorted(path.rglob("*")):
+        if not file.is_file() or file == path / _FILE:
+            continue
+        try:
+            if file.name.endswith(".json"):
+                json.loads(file.read_text())
+            elif file.name.endswith(_PICKLE_SUFFIXES):
+                _NoGlobals(io.BytesIO(file.read_bytes())).load()  # _refuse_code ran first: plain values only
+            elif file.name.endswith(_TORCH_SUFFIXES):
+                torch.load(file, weights_only=True, map_location="cpu")
+        except Exception as err:
+            raise CheckpointError(
+                f"The checkpoint file {file} is truncated or corrupted ({type(err).__name__}: {_gist(err, 200)})."
+            ) from None
+    roots = []
+    for meta_file in sorted(path.rglob("meta.json")):
+        _check_memmap_files(meta_file)
+        if not (meta_file.parent.parent / "meta.json").exists():
+            roots.append(meta_file.parent)
+    dumps = [d for d in sorted(path.iterdir()) if d.is_dir() and ((d / "buffer_metadata.json").exists() or (d / "storage").is_dir())]
+    for dump in dumps:
+        for needed in ("buffer_metadata.json", "storage/storage_metadata.json", "writer/metadata.json"):
+            if not (dump / needed).is_file():
+                raise CheckpointError(f"The replay-buffer dump {dump} of the checkpoint is incomplete: {dump / needed} is missing.")
+    result = state.get("result")
+    labels = int(result.get("expert_labels", 0)) + int(result.get("self_labels", 0)) if isinstance(result, dict) else 0
+    dataset = path / "dataset"
+    if labels > 0 and dataset.is_dir() and not (dataset / "buffer_metadata.json").is_file():
+        raise CheckpointError(f"The checkpoint holds {labels} labels but its dataset dump {dataset} is empty or incomplete.")
+    for root in roots:
+        try:
+            TensorDict.load_memmap(root, allow_pickle=False)
+        except Exception as err:
+            raise CheckpointError(
+                f"The memory-mapped tensors in {root} cannot be read ({type(err).__name__}: {_gist(err)})."
+            ) from None
+
+
+def _check_memmap_files(meta_file: Path) -> None:
+    try:
+        from tensordict._utils_key_json import _encode_key_for_filesystem
+    except ImportError:  # a tensordict without robust file names
+        def _encode_key_for_filesystem(key, robust=True):
+            return key
+    meta = json.loads(meta_file.read_text())
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"The checkpoint file {meta_file} is not a tensordict's metadata.")
+    for key, entry in meta.items():
+        if not isinstance(entry, dict) or "shape" not in entry or "dtype" not in entry or entry.get("is_nested"):
+            continue
+        try:
+            numel = math.prod(int(n) for n in entry["shape"])
+            dtype = getattr(torch, str(entry["dtype"]).removeprefix("torch."))
+            itemsize = dtype.itemsize
+        except (TypeError, ValueError, AttributeError):
+            raise CheckpointError(f"The checkpoint file {meta_file} has a bad entry {key!r}: {entry}.") from None
+        if numel == 0:
+            continue
+        names = dict.fromkeys([f"{_encode_key_for_filesystem(key)}.memmap", f"{key}.memmap"])
+        file = next((meta_file.parent / n for n in names if (meta_file.parent / n).is_file()), None)
+        if file is None:
+            raise CheckpointError(f"The checkpoint lacks the tensor file of {key!r} listed in {meta_file}.")
+        if file.stat().st_size < numel * itemsize:
+            raise CheckpointError(
+                f"The checkpoint file {file} is truncated: {file.stat().st_size} bytes for {numel * itemsize}."
+            )
+
+
+def _gist(err: BaseException, limit: int = 300) -> str:
+    """The informative part of an error message, on one line (torch's weights_only errors open with advice)."""
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(err))
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    telling = [line for line in lines if re.search(r"GLOBAL|Unsupported|WeightsUnpickler|central directory|invalid load key", line)]
+    return " ".join(telling or lines)[:limit] or "no message"
 
 
 def _load_one(path: Path) -> dict[str, Any]:
@@ -77,27 +292,38 @@ def _load_one(path: Path) -> dict[str, Any]:
         raise CheckpointError(f"No checkpoint file at {file}.")
     try:
         state = torch.load(file, weights_only=True, map_location="cpu")
-    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError, AttributeError, TypeError) as err:
+    except Exception as err:  # weights_only=True: whatever the failure, no code from the file ran
         raise CheckpointError(
-            f"The checkpoint {file} cannot be read safely ({type(err).__name__}: {str(err)[:300]}). It is truncated, "
+            f"The checkpoint {file} cannot be read safely ({type(err).__name__}: {_gist(err)}). It is truncated, "
             "corrupted, or holds objects other than tensors and plain values; checkpoints are loaded with "
             "weights_only=True, so no code from the file runs."
         ) from None
     if not isinstance(state, dict) or state.get("format") != "torchrl-devdagger-checkpoint":
         raise CheckpointError(f"{file} is not a torchrl-devdagger checkpoint.")
+    _check_extra_dirs(path, state)
     return state
 
 
 def load_checkpoint(directory: str | Path) -> tuple[dict[str, Any], Path]:
     """Loads the newest good checkpoint of ``directory``: ``checkpoint/``, else ``checkpoint.prev/``.
 
+    A checkpoint is good when ``checkpoint.pt`` reads with ``torch.load(weights_only=True)`` and the
+    files beside it (the dataset dump) are complete. A save killed after its new checkpoint was
+    whole but before it took the place of ``checkpoint/`` is finished first. No file is unpickled
+    with code: a folder holding a pickle that names a class or function is refused.
+
     Returns:
         ``(state, path)``: the state and the checkpoint folder it came from.
 
     Raises:
+        UnsafeCheckpointError: when a file of ``checkpoint/`` or ``checkpoint.prev/`` would run code
+            when loaded (no fallback), naming the file.
         CheckpointError: when neither can be read, naming the files.
     """
     directory = Path(directory)
+    _finish_interrupted_save(directory)
+    for name in ("checkpoint", "checkpoint.prev"):
+        _refuse_code(directory / name)
     errors = []
     for name in ("checkpoint", "checkpoint.prev"):
         path = directory / name

@@ -150,7 +150,59 @@ class GPLearner(NoviceLearner):
 
     def condition(self, inputs: torch.Tensor, labels: torch.Tensor) -> None:
         if self.condition_online and inputs.shape[0] > 0:
-            self.module.extend(*self._augment(inputs, labels))
+            x, y = self._augment(inputs, labels)
+            capacity, n = getattr(self.module, "capacity", None), getattr(self.module, "n_data", None)
+            if capacity is not None and n is not None and n + x.shape[0] > capacity:
+                raise ValueError(
+                    f"GPLearner.condition: the GP holds {n} of novice.capacity={capacity} points and {x.shape[0]} more "
+                    f"arrived{' (with their mirror images)' if self.mirror else ''} before the next refit. Its capacity "
+                    "must cover the dataset's rows (dataset.max_size) plus the labels of one refit period "
+                    f"(collector.refit_every){', twice that with novice.mirror=true' if self.mirror else ''}: raise "
+                    "novice.capacity, or lower dataset.max_size (with dataset.when_full='drop_oldest' or "
+                    "'drop_lowest_std') or collector.refit_every; GPLearner.check_capacity() checks this before a run."
+                )
+            self.module.extend(x, y)
+
+    def required_capacity(self, max_rows: int, labels_between_refits: int, total_labels: int | None = None) -> int:
+        """The most points the GP holds in a run whose dataset keeps at most ``max_rows`` rows.
+
+        A refit sets the GP's data to the dataset (at most ``max_rows`` rows); with
+        ``condition_online`` each label until the next refit is added on top (at most
+        ``labels_between_refits``: the env steps of one refit period). A run cannot take more than
+        ``total_labels`` labels (its collection steps), if given. Mirrored labels double it all.
+
+        Examples:
+            >>> learner = GPLearner(GPPolicy(2, 1, capacity=5000), mirror=True)  # doctest: +SKIP
+            >>> learner.required_capacity(2000, 30)  # doctest: +SKIP
+            4060
+        """
+        rows = check_int("dataset.max_size", max_rows, minimum=1)
+        if self.condition_online:
+            rows += check_int("collector.refit_every", labels_between_refits, minimum=0)
+        if total_labels is not None:
+            rows = min(rows, check_int("collector.total_frames", total_labels, minimum=0))
+        return rows * (2 if self.mirror else 1)
+
+    def check_capacity(self, max_rows: int, labels_between_refits: int, total_labels: int | None = None) -> int:
+        """Raises a ``ValueError`` before a run whose GP would overflow its fixed-capacity buffers.
+
+        See :meth:`required_capacity`; returns it. A GP never reallocates its buffers: without this
+        check, a run with too small a ``novice.capacity`` stops at the first label that does not fit.
+
+        Raises:
+            ValueError: naming ``novice.capacity``, the capacity needed and how to get there.
+        """
+        need = self.required_capacity(max_rows, labels_between_refits, total_labels)
+        capacity = getattr(self.module, "capacity", None)
+        if capacity is not None and need > capacity:
+            raise ValueError(
+                f"novice.capacity={capacity} is too small: with dataset.max_size={max_rows} and up to "
+                f"{labels_between_refits} labels between refits (collector.refit_every)"
+                f"{', mirrored (novice.mirror=true)' if self.mirror else ''}, the GP holds up to {need} points. "
+                f"Set novice.capacity >= {need}, or lower dataset.max_size (with dataset.when_full='drop_oldest' "
+                "or 'drop_lowest_std') or collector.refit_every."
+            )
+        return need
 
     def _feature_fit_due(self, n: int) -> bool:
         if self.train_feature == "never" or getattr(self.module, "feature", None) is None:

@@ -12,7 +12,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.collectors import Collector
+from torchrl.collectors import BaseCollector, Collector
 from torchrl.envs import EnvBase, TransformedEnv
 
 from torchrl_devdagger._validation import check_int
@@ -22,11 +22,12 @@ from torchrl_devdagger.dagger.checkpoint import (
     save_checkpoint,
     set_gym_env_state,
 )
+from torchrl_devdagger.dagger.collectors import make_collector, sync_policy
 from torchrl_devdagger.dagger.dataset import LabelledReplayBuffer
 from torchrl_devdagger.dagger.learners import NoviceLearner
 from torchrl_devdagger.dagger.query_transform import ExpertQueryTransform
 
-__all__ = ["DAggerTrainer", "TrainResult", "collection_batch", "find_query_transform"]
+__all__ = ["DAggerTrainer", "TrainResult", "collection_batch", "find_query_transform", "WORKERS_RESUME_ERROR"]
 
 _FORMAT = "torchrl-devdagger-checkpoint"
 
@@ -35,6 +36,13 @@ BATCHED_RESUME_ERROR = (
     "resume needs the runtime state of every gymnasium env inside the SerialEnv and of its buffers, which "
     "the checkpoint does not hold yet. Rerun from scratch, or use collector.num_envs=1 for resumable runs "
     "(the checkpoints of a fleet run still hold the novice, the dataset, the gate and the results so far)."
+)
+
+WORKERS_RESUME_ERROR = (
+    "resume is not supported for a run over several workers (collector.num_workers > 1): the envs, "
+    "experts and gates live in the worker processes, whose runtime state the checkpoint does not hold. "
+    "Rerun from scratch, or use collector.num_workers=1 for resumable runs (the checkpoints of a "
+    "multi-worker run still hold the novice, the dataset and the results so far)."
 )
 
 
@@ -143,9 +151,23 @@ class DAggerTrainer:
     hold everything but the envs' runtime state (that of N gymnasium envs inside a
     :class:`~torchrl.envs.SerialEnv` is not snapshotted): ``resume=True`` with a batched env raises.
 
+    Workers: ``env`` may be a sequence of ``W`` env factories (picklable callables; each builds
+    a worker's env, a single env or a batched one of ``E`` envs, with its own
+    :class:`ExpertQueryTransform`, expert and gate). The collection then runs on TorchRL's
+    multi-process collector (``backend="multiprocessing"``) or Ray collector (``backend="ray"``),
+    see :func:`~torchrl_devdagger.dagger.make_collector`; the run counts ``W * E`` envs, in worker
+    order, as a fleet does. The novice is refitted here, in the trainer's process, and its weights
+    and buffers (the GP's training set and hyperparameters) reach every worker through TorchRL's
+    weight sync after each batch that changed it: a refit, or new labels, which the trainer
+    conditions the novice on at the end of the batch (in-process, a label conditions the novice at
+    once; with workers, a worker's labels reach all workers at the end of the batch, every
+    ``frames_per_batch / W`` steps). Each worker's gate decides for its own envs (a
+    :class:`~torchrl_devdagger.dagger.FleetGate` budget is per worker, a warm-up is counted per
+    worker). ``resume=True`` with workers raises.
+
     Args:
-        env (EnvBase): a single env, or a batched env with a 1-D batch (N envs), with an
-            :class:`ExpertQueryTransform`.
+        env (EnvBase or sequence of callables): a single env, or a batched env with a 1-D batch (N
+            envs), with an :class:`ExpertQueryTransform`; or the env factories of the workers.
         learner (NoviceLearner): the novice and how to refit it.
         dataset (LabelledReplayBuffer): the aggregated dataset.
         total_frames (int): env steps (collection steps with one env); a multiple of N.
@@ -162,6 +184,9 @@ class DAggerTrainer:
             during training; what a callback stores in ``trainer.result.curve`` is checkpointed.
             A callback must not draw from torch's global RNG (wrap it in
             ``torch.random.fork_rng()``), or a resumed run would differ from an uninterrupted one.
+        backend (str): with env factories, ``"multiprocessing"`` (default) or ``"ray"``.
+        ray_init_config (mapping, optional): ``ray.init`` options with ``backend="ray"``, e.g.
+            ``{"address": "auto"}`` for a running cluster; default: a local instance.
     """
 
     def __init__(
@@ -179,8 +204,22 @@ class DAggerTrainer:
         progress: bool = True,
         resume: bool = False,
         callbacks: Sequence[Callable[["DAggerTrainer"], None]] = (),
+        backend: str = "multiprocessing",
+        ray_init_config: dict[str, Any] | None = None,
     ):
+        self.env_factories: list[Callable[[], EnvBase]] | None = None
+        if not isinstance(env, EnvBase):
+            if not isinstance(env, Sequence) or not env or not all(callable(f) for f in env):
+                raise TypeError(
+                    f"DAggerTrainer(env) takes an env or a non-empty sequence of env factories (one per worker), "
+                    f"got {type(env).__name__}."
+                )
+            self.env_factories = list(env)
+            env = self.env_factories[0]()  # a probe: the envs' batch size and query transform
         self.env = env
+        self.backend = backend
+        self.ray_init_config = ray_init_config
+        self.num_workers = 1 if self.env_factories is None else len(self.env_factories)
         self.learner = learner
         self.dataset = dataset
         self.total_frames = check_int("total_frames", total_frames, minimum=1)
@@ -192,23 +231,31 @@ class DAggerTrainer:
         self.progress = bool(progress)
         self.callbacks = list(callbacks)
         self.query = find_query_transform(env)
-        self.query.on_label = self._on_label
         if len(env.batch_size) > 1:
             raise ValueError(f"DAggerTrainer takes a single env or a 1-D batch of envs, got batch size {tuple(env.batch_size)}.")
-        self.batched = len(env.batch_size) == 1
-        self.num_envs = env.batch_size.numel()
+        self.num_envs = env.batch_size.numel() * self.num_workers
+        self.batched = self.num_envs > 1
+        if self.env_factories is None:
+            self.query.on_label = self._on_label
+        else:  # the workers label; the probe only told the envs' shape
+            env.close(raise_if_closed=False)
         self.frames_per_batch = collection_batch(self.total_frames, self.refit_every, self.num_envs)
         self._refit_frames = self.num_envs * -(-self.refit_every // self.num_envs)
         self.result = TrainResult(num_envs=self.num_envs)
         self._previous_executed: torch.Tensor | None = None
         self._labels_since_refit = 0
+        self._novice_changed = False
         self._resume_state: dict[str, Any] | None = None
         if resume:
             if self.run_dir is None:
                 raise ValueError("resume=True needs run_dir, the folder of the run to continue.")
+            if self.num_workers > 1:
+                raise ValueError(WORKERS_RESUME_ERROR)
             if self.batched:
                 raise ValueError(BATCHED_RESUME_ERROR)
-            self._resume_state, _ = load_checkpoint(self.run_dir)
+            self._resume_state, self._resume_path = load_checkpoint(self.run_dir)
+            if int(self._resume_state.get("num_workers", 1)) != 1:
+                raise ValueError(WORKERS_RESUME_ERROR)
             if int(self._resume_state.get("num_envs", 1)) != 1:
                 raise ValueError(BATCHED_RESUME_ERROR)
 
@@ -216,18 +263,18 @@ class DAggerTrainer:
     def _on_label(self, states: TensorDictBase, labels: torch.Tensor) -> None:
         self.learner.condition(states.get(self.input_key), labels)
 
-    def _make_collector(self, frames: int) -> Collector:
+    def _make_collector(self, frames: int) -> BaseCollector:
         # Batches of gcd(refit_every, total_frames) steps: exactly total_frames are collected
         # (1000 with refits every 30 gives batches of 10) and refits fall every refit_every steps.
         # With N envs a batch is N * (collection steps); see collection_batch.
-        return Collector(
-            self.env,
+        return make_collector(
+            self.env if self.env_factories is None else self.env_factories,
             self.learner.policy,
             frames_per_batch=self.frames_per_batch,
             total_frames=frames,
-            trust_policy=True,
-            auto_register_policy_transforms=False,
-            **({"policy_device": self.policy_device} if self.policy_device is not None else {}),
+            backend=self.backend,
+            policy_device=self.policy_device,
+            ray_init_config=self.ray_init_config,
         )
 
     def train(self) -> TrainResult:
@@ -246,6 +293,13 @@ class DAggerTrainer:
         try:
             for data in collector:
                 refitted = self._process_batch(data)
+                failure = self._expert_failure(data)
+                if failure is not None:  # the labels so far are stored: keep them, then stop
+                    if self.run_dir is not None:
+                        self.save(collector)
+                    raise failure
+                if self._novice_changed:
+                    sync_policy(collector, self.learner.policy)
                 self.result.wall_seconds += time.perf_counter() - start
                 for callback in self.callbacks:  # not counted in the training time
                     callback(self)
@@ -263,6 +317,28 @@ class DAggerTrainer:
                 bar.close()
             collector.shutdown()
         return self.result
+
+    def _expert_failure(self, data: TensorDictBase) -> Exception | None:
+        """The error of an expert that gave up in this batch (``"expert_failed"``), or ``None``."""
+        failed = data.get(("next", "expert_failed"), None)
+        if failed is None or not bool(failed.any()):
+            return None
+        if self.env_factories is None and self.query.failed_error is not None:
+            error = self.query.failed_error
+        else:  # the error itself stayed in the worker
+            from torchrl_devdagger.experts import ExpertUnavailableError
+
+            worker_error = RuntimeError("the error was raised in a collector worker; see its warning")
+            error = ExpertUnavailableError(
+                "The expert of a collector worker gave up (see the worker's warning for its attempts and last error).",
+                attempts=0, timeout_s=None, last_error=worker_error,
+            )
+        where = f"; the checkpoint in {self.run_dir / 'checkpoint'} holds every label so far" if self.run_dir is not None else ""
+        error.add_note(
+            f"DAggerTrainer stopped after {self.result.frames} env steps with {self.result.expert_labels} expert "
+            f"labels{where}: restore the expert and rerun with resume=<run dir>."
+        )
+        return error
 
     def _progress_bar(self):
         if not self.progress:
@@ -282,9 +358,10 @@ class DAggerTrainer:
     def _process_batch(self, data: TensorDictBase) -> bool:
         """Stores the batch's labels, refits if there are new ones (returns whether it did), logs."""
         if self.batched:
-            # [N, T] -> [T, N] -> rows in time order, env by env within a step (the order in
-            # which the gate decided and the novice conditioned on the labels).
-            data = data.permute(1, 0)
+            # [N, T] (or [W, E, T] from W workers of E envs) -> [T, N] -> rows in time order, env
+            # by env within a step (the order in which the gate decided and the novice
+            # conditioned on the labels).
+            data = data.reshape(self.num_envs, -1).permute(1, 0)
         data = data.reshape(-1)
         n = data.shape[0]
         data.set("collection_step", torch.arange(self.result.frames, self.result.frames + n))
@@ -307,7 +384,15 @@ class DAggerTrainer:
         self._labels_since_refit += len(rows)
         fit_info: dict[str, Any] = {}
         refit_due = self.result.frames % self._refit_frames == 0 or self.result.frames >= self.total_frames
-        if refit_due and self._labels_since_refit > 0:
+        refit = refit_due and self._labels_since_refit > 0
+        self._novice_changed = refit
+        if self.env_factories is not None and len(rows) and not refit:
+            # the workers' labels: what on_label does at once in-process, at the end of the batch
+            expert_rows = rows[~rows["self_labelled"]]
+            if len(expert_rows):
+                self.learner.condition(expert_rows.get(self.input_key), expert_rows.get("label"))
+                self._novice_changed = True
+        if refit:
             self._labels_since_refit = 0
             dataset_rows = self.dataset[:]  # one copy of the dataset per refit
             fit_info = self.learner.refit(dataset_rows.get(self.input_key), dataset_rows.get("label"), rows=dataset_rows)
@@ -376,15 +461,17 @@ class DAggerTrainer:
         getter = getattr(self.query.expert, "state_dict_controller", None)
         return getter() if getter is not None else None
 
-    def save(self, collector: Collector | None = None) -> None:
+    def save(self, collector: BaseCollector | None = None) -> None:
         """Writes the checkpoint of the run so far to ``run_dir/checkpoint/``."""
         state = {
             "format": _FORMAT,
             "num_envs": self.num_envs,
+            "num_workers": self.num_workers,
             "result": self.result.to_dict(),
             "learner": self.learner.state_dict(),
-            "gate": self.query.gate.state_dict(),
-            "expert": self._controller_state(),
+            # with workers, the gates and experts that ran are the workers'
+            "gate": self.query.gate.state_dict() if self.env_factories is None else None,
+            "expert": self._controller_state() if self.env_factories is None else None,
             "torch_rng": torch.get_rng_state(),
             "previous_executed": self._previous_executed,
             "labels_since_refit": self._labels_since_refit,
@@ -416,12 +503,14 @@ class DAggerTrainer:
             self.query.expert.load_controller_state(state["expert"])
         self._previous_executed = state["previous_executed"]
         self._labels_since_refit = int(state["labels_since_refit"])
-        dataset_dir = self.run_dir / "checkpoint" / "dataset"
+        dataset_dir = self._resume_path / "dataset"  # the checkpoint loaded: checkpoint.prev/ after a fallback
         if self.result.expert_labels + self.result.self_labels > 0:
             self.dataset.loads(dataset_dir)
-        if len(self.dataset) != self.result.expert_labels + self.result.self_labels:
+        received = getattr(self.dataset, "rows_received", len(self.dataset))  # rows stored, evicted ones included
+        if received != self.result.expert_labels + self.result.self_labels:
             warnings.warn(
-                f"The resumed dataset has {len(self.dataset)} rows for {self.result.expert_labels} expert labels.",
+                f"The resumed dataset has received {received} rows for {self.result.expert_labels} expert labels "
+                f"and {self.result.self_labels} self-labels.",
                 stacklevel=2,
             )
 

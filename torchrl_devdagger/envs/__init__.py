@@ -6,6 +6,7 @@ from torchrl_devdagger.envs.continuous_cartpole import (
     register as register_continuous_cartpole,
 )
 from torchrl_devdagger.envs.fast_render import RenderFrames, render_cartpole
+from torchrl_devdagger.envs.finite import NONFINITE_MODES, NonFiniteGuard, NonFiniteObservationError
 from torchrl_devdagger.envs.pixels import CART_CROP, ResizeFrames
 from torchrl_devdagger.envs.random_action import RandomActionTransform
 
@@ -16,6 +17,9 @@ __all__ = [
     "CONTINUOUS_CARTPOLE_ID",
     "ContinuousCartPoleEnv",
     "ENV_NAMES",
+    "NONFINITE_MODES",
+    "NonFiniteGuard",
+    "NonFiniteObservationError",
     "RENDERERS",
     "RandomActionTransform",
     "RenderFrames",

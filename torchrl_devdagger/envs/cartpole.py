@@ -11,6 +11,7 @@ from torchrl.envs import CatFrames, Compose, GymEnv, StepCounter, TransformedEnv
 from torchrl_devdagger._validation import check_choice, check_int, check_probability
 from torchrl_devdagger.envs.continuous_cartpole import CONTINUOUS_CARTPOLE_ID, register
 from torchrl_devdagger.envs.fast_render import RenderFrames, check_crop
+from torchrl_devdagger.envs.finite import NONFINITE_MODES, NonFiniteGuard
 from torchrl_devdagger.envs.pixels import CART_CROP, ResizeFrames
 from torchrl_devdagger.envs.random_action import RandomActionTransform
 
@@ -40,6 +41,7 @@ _OPTIONS = (
     "renderer",
     "random_action_prob",
     "continuous",
+    "on_nonfinite",
     "seed",
     "device",
 )
@@ -55,6 +57,7 @@ def make_cartpole_env(
     renderer: str = "gymnasium",
     random_action_prob: float = 0.0,
     continuous: bool = False,
+    on_nonfinite: str = "raise",
     seed: int | None = None,
     device: torch.device | str | None = None,
     **unknown: Any,
@@ -88,6 +91,16 @@ def make_cartpole_env(
         random_action_prob (float): probability that the executed action is replaced by a
             uniform random one (the paper's evaluation noise is 0.2).
         continuous (bool): continuous-force variant instead of the discrete one.
+        on_nonfinite (str): what a nan or inf in the state does
+            (:class:`~torchrl_devdagger.envs.finite.NonFiniteGuard`, always on): ``"raise"``
+            (default) stops with a :class:`~torchrl_devdagger.envs.finite.NonFiniteObservationError`
+            naming the step; ``"skip_episode"`` ends the episode on that step, keeps the state
+            finite and flags the step ``("next", "nonfinite")``. The guard checks
+            ``"observation"`` before the frames are drawn from it (``renderer="fast"``) and
+            before anything appended later (the expert) reads it. Gymnasium's renderer draws
+            inside the base env, before any transform, and raises on a nan state (``"cannot
+            convert float NaN to integer"``): for pixels that must survive a nan state, use
+            ``renderer="fast"``.
         seed (int, optional): seeds the env and the random-action noise.
         device (torch.device, optional): device of the env's outputs.
 
@@ -115,6 +128,7 @@ def make_cartpole_env(
     frame_size = check_int("frame_size", frame_size, minimum=8)
     frames = check_int("frames", frames, minimum=1)
     random_action_prob = check_probability("random_action_prob", random_action_prob)
+    on_nonfinite = check_choice("on_nonfinite", on_nonfinite, NONFINITE_MODES)
     if isinstance(crop, str):
         check_choice("crop", crop, ("cart",))
         crop = CART_CROP
@@ -136,8 +150,15 @@ def make_cartpole_env(
         device=device,
     )
     transforms = [StepCounter()]
+    # The state's guard sees the base env's output after the step counter (its errors name the
+    # step) and before whatever reads the state: RenderFrames, which draws the frame from it, and
+    # the expert-query transform appended after this Compose. The other transforms never read the
+    # state, so elsewhere it comes last and leaves their places (and checkpointed state-dict
+    # keys) as they were.
+    guard = NonFiniteGuard(in_keys=("observation",), on_nonfinite=on_nonfinite)
     if from_pixels:
         if renderer == "fast":
+            transforms.append(guard)
             transforms.append(RenderFrames(frame_size, crop=crop, in_keys=["observation"], out_keys=["pixels"]))
         else:
             transforms.append(ResizeFrames(frame_size, crop=crop, in_keys=["pixels"]))
@@ -145,6 +166,8 @@ def make_cartpole_env(
             transforms.append(CatFrames(N=frames, dim=-3, in_keys=["pixels"]))
     if random_action_prob > 0:
         transforms.append(RandomActionTransform(random_action_prob, seed=seed))
+    if not (from_pixels and renderer == "fast"):
+        transforms.append(guard)
     env = TransformedEnv(base_env, Compose(*transforms))
     if seed is not None:
         env.set_seed(seed)

@@ -1,6 +1,8 @@
 """Evaluation noise: replace the executed action by a uniform random one with some probability."""
 from __future__ import annotations
 
+import warnings
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
@@ -26,6 +28,10 @@ class RandomActionTransform(Transform):
         seed (int, optional): seed of the transform's own generator, so the noise is reproducible
             and independent of the policy's random numbers.
 
+    The generator's state is part of the transform's ``state_dict()`` (its ``_extra_state``, a
+    uint8 tensor, loadable with ``torch.load(..., weights_only=True)``), so a run resumed from a
+    checkpoint of ``env.transform.state_dict()`` draws the same replacements as an uninterrupted one.
+
     Examples:
         >>> from torchrl.envs import GymEnv, TransformedEnv
         >>> env = TransformedEnv(GymEnv("CartPole-v1", categorical_action_encoding=True),
@@ -45,6 +51,32 @@ class RandomActionTransform(Transform):
     def set_seed(self, seed: int) -> None:
         """Reseeds the transform's generator."""
         self._generator.manual_seed(int(seed))
+
+    # The generator's state travels with the module's state_dict, the nn.Module way.
+    def get_extra_state(self) -> torch.Tensor:
+        return self._generator.get_state()  # a uint8 tensor, so the state dict holds tensors only
+
+    def set_extra_state(self, state) -> None:
+        if not isinstance(state, torch.Tensor) or state.dtype != torch.uint8:
+            raise ValueError(
+                "RandomActionTransform.load_state_dict: the extra state must be the generator's state, a uint8 "
+                f"tensor (what get_extra_state() returns), got {getattr(state, 'dtype', type(state).__name__)}."
+            )
+        self._generator.set_state(state.detach().cpu())
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
+        key = prefix + "_extra_state"
+        absent = key not in state_dict
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)
+        if absent and key in missing_keys:
+            # A state dict from before the generator was saved: load it, keeping the current draws.
+            missing_keys.remove(key)
+            warnings.warn(
+                "RandomActionTransform.load_state_dict: the state dict has no random-action generator "
+                f"state ({key!r}); the generator keeps its current state, so the replaced actions differ "
+                "from those of the run that wrote it.",
+                stacklevel=2,
+            )
 
     @property
     def _action_spec(self) -> TensorSpec:

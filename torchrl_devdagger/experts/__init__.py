@@ -4,6 +4,7 @@ from torchrl_devdagger.experts.base import CartPoleExpert
 from torchrl_devdagger.experts.lqr import LQRExpert, cartpole_lqr_gain
 from torchrl_devdagger.experts.pd import PDExpert
 from torchrl_devdagger.experts.pid import PIDExpert
+from torchrl_devdagger.experts.reliable import ExpertUnavailableError, RetryingExpert
 
 EXPERTS = {"pid": PIDExpert, "pd": PDExpert, "lqr": LQRExpert}
 
@@ -13,4 +14,14 @@ def make_expert(name: str = "pid", **kwargs) -> CartPoleExpert:
     return EXPERTS[check_choice("expert.name", name, EXPERTS)](**kwargs)
 
 
-__all__ = ["CartPoleExpert", "EXPERTS", "LQRExpert", "PDExpert", "PIDExpert", "cartpole_lqr_gain", "make_expert"]
+__all__ = [
+    "CartPoleExpert",
+    "EXPERTS",
+    "ExpertUnavailableError",
+    "LQRExpert",
+    "PDExpert",
+    "PIDExpert",
+    "RetryingExpert",
+    "cartpole_lqr_gain",
+    "make_expert",
+]

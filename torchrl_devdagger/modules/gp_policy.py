@@ -9,6 +9,7 @@ environment: an uncertainty gate (DevDAgger queries the expert when
 from __future__ import annotations
 
 import math
+import os
 import pickle
 import time
 import warnings
@@ -18,7 +19,7 @@ from typing import Any, Sequence
 
 import gpytorch
 import torch
-from linear_operator.utils.errors import NotPSDError
+from linear_operator.utils.errors import NanError, NotPSDError
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
@@ -43,6 +44,10 @@ _ACTION_MAPPINGS = ("identity", "discrete")
 _OBJECTIVES = ("fast", "gpytorch")
 _SUBSET_SEED = 0x5EED_5B5E7  # base seed of the fit_subset draws (combined with num_fits and n)
 _INDUCING_SEED = 0x1_2D0C_5EED  # base seed of the k-means++ choice of the inducing inputs (combined with num_fits and n)
+# Largest magnitude of a target (or, without a feature module, of an input) the GP accepts: it squares
+# them (variances, squared distances), and float64 overflows above ~1.3e154 squared.
+_MAX_MAGNITUDE = 1e150
+_TINY_TARGET_STD = 1e-150  # below it a target std counts as zero (its square, a variance, would underflow)
 
 
 class GPFitWarning(UserWarning):
@@ -473,6 +478,13 @@ class GPPolicy(TensorDictModuleBase):
                     f"GPPolicy(initial_lengthscale={initial_lengthscale!r}): pass one positive float or {input_dim} of them."
                 )
             kernel = self.gp.covar_module.base_kernel
+            upper = math.inf if lengthscale_upper_bound is None else float(lengthscale_upper_bound)
+            if not bool(((values >= float(lengthscale_lower_bound)) & (values <= upper)).all()):
+                raise ValueError(
+                    f"GPPolicy(initial_lengthscale={initial_lengthscale!r}): the initial lengthscales must lie "
+                    f"between lengthscale_lower_bound={lengthscale_lower_bound!r} and lengthscale_upper_bound="
+                    f"{lengthscale_upper_bound!r} (novice.lengthscale_bounds): move them inside, or widen the bounds."
+                )
             kernel.lengthscale = values.expand(input_dim).expand_as(kernel.lengthscale).clone()
         self.gp.eval()
         self.input_normalization = input_normalization
@@ -490,11 +502,11 @@ class GPPolicy(TensorDictModuleBase):
         self._obs_dtype_arg = obs_dtype
         if obs_shape is not None:
             obs_shape = tuple(int(s) for s in obs_shape)
-            self.register_buffer("train_inputs", torch.zeros((capacity, *obs_shape), dtype=obs_dtype or torch.get_default_dtype()))
+            self.register_buffer("train_inputs", _zeros((capacity, *obs_shape), obs_dtype or torch.get_default_dtype(), "capacity"))
         else:  # allocated on the first data (or load_state_dict)
             self.register_buffer("train_inputs", torch.zeros((capacity, 0), dtype=obs_dtype or torch.get_default_dtype()))
         self._obs_shape = obs_shape
-        self.register_buffer("train_targets", torch.zeros(capacity, action_dim, dtype=f64))
+        self.register_buffer("train_targets", _zeros((capacity, action_dim), f64, "capacity"))
         self.register_buffer("num_data", torch.zeros((), dtype=torch.long))
         self.register_buffer("input_mean", torch.zeros(input_dim, dtype=f64))
         self.register_buffer("input_std", torch.ones(input_dim, dtype=f64))
@@ -503,10 +515,13 @@ class GPPolicy(TensorDictModuleBase):
             "target_std", torch.full((action_dim,), 1.0 if target_scale is None else float(target_scale), dtype=f64)
         )
         self.register_buffer("num_fits", torch.zeros((), dtype=torch.long))
+        # bumped by every change of the data or the fit: a copy that receives the buffers by a
+        # weight sync (whose in-place writes bump no tensor version) compares it by value
+        self.register_buffer("data_version", torch.zeros((), dtype=torch.long))
         if self.max_exact_points is not None:
             # sparse mode (n_data > max_exact_points): the inducing inputs in feature units (before
             # standardization, so refits with new statistics keep them), valid when num_inducing > 0
-            self.register_buffer("inducing_inputs", torch.zeros(self.inducing_points, input_dim, dtype=f64))
+            self.register_buffer("inducing_inputs", _zeros((self.inducing_points, input_dim), f64, "inducing_points"))
             self.register_buffer("num_inducing", torch.zeros((), dtype=torch.long))
 
         # ---------------------------------------------------------------- caches
@@ -613,6 +628,8 @@ class GPPolicy(TensorDictModuleBase):
             )
         if Y.is_complex():
             raise ValueError(f"GPPolicy.{where}: Y must be real, got dtype {Y.dtype}.")
+        if X.is_complex():
+            raise ValueError(f"GPPolicy.{where}: X must be real, got dtype {X.dtype}.")
         obs_shape = tuple(X.shape[1:])
         if self._obs_shape is not None and obs_shape != self._obs_shape:
             if self.feature is None:
@@ -631,8 +648,37 @@ class GPPolicy(TensorDictModuleBase):
             if not torch.isfinite(Y).all():
                 raise ValueError(f"GPPolicy.{where}: Y contains non-finite values (nan/inf); remove those points.")
         if n > 0:
+            self._check_magnitudes(X, Y.to(torch.float64), where)
             self._check_feature_output(X[:1].to(self.device), f"GPPolicy.{where}(X)")
         return X, Y.to(torch.float64)
+
+    def _check_magnitudes(self, X: torch.Tensor, Y: torch.Tensor, where: str) -> None:
+        """Refuses data the GP arithmetic cannot hold: values that overflow the stored observation dtype,
+        and targets (inputs, without a feature module) whose squares overflow float64."""
+        stored = self._obs_dtype_arg or (self.train_inputs.dtype if self._obs_shape is not None else X.dtype)
+        if X.numel() and X.is_floating_point() and stored.is_floating_point and X.dtype != stored:
+            big = float(X.abs().amax())
+            if big > torch.finfo(stored).max:
+                raise ValueError(
+                    f"GPPolicy.{where}: X has values of magnitude up to {big:.3g}, which overflow the stored observation "
+                    f"dtype {stored} (largest finite value {torch.finfo(stored).max:.3g}): rescale the observations, or "
+                    "construct the policy with obs_dtype=torch.float64."
+                )
+        if self.feature is None and X.numel() and X.is_floating_point():
+            big = float(X.abs().amax())
+            if big > _MAX_MAGNITUDE:
+                raise ValueError(
+                    f"GPPolicy.{where}: X has values of magnitude up to {big:.3g}; the GP accepts inputs up to "
+                    f"{_MAX_MAGNITUDE:g} (it squares distances in float64): rescale the observations (e.g. with a "
+                    "FeatureScaling feature)."
+                )
+        big = float(Y.abs().amax()) if Y.numel() else 0.0
+        if big > _MAX_MAGNITUDE:
+            raise ValueError(
+                f"GPPolicy.{where}: Y has values of magnitude up to {big:.3g}; the GP accepts targets up to "
+                f"{_MAX_MAGNITUDE:g} (it squares the target scale for its variances, in float64): rescale the targets "
+                "(divide them by a constant, and multiply the predictions back)."
+            )
 
     def _check_feature_output(self, x: torch.Tensor, where: str) -> None:
         if self.feature is None or self._feature_checked:
@@ -660,7 +706,7 @@ class GPPolicy(TensorDictModuleBase):
         dtype = self._obs_dtype_arg or dtype
         if not (dtype.is_floating_point or dtype in (torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64, torch.bool)):
             raise ValueError(f"GPPolicy: unsupported observation dtype {dtype}.")
-        self.train_inputs = torch.zeros((self.capacity, *obs_shape), dtype=dtype, device=self.device)
+        self.train_inputs = _zeros((self.capacity, *obs_shape), dtype, "capacity", self.device)
         self._obs_shape = tuple(obs_shape)
         self._watched = False
 
@@ -671,7 +717,9 @@ class GPPolicy(TensorDictModuleBase):
         are kept until the next :meth:`fit`.
 
         Raises:
-            ValueError: on shape disagreement, non-finite values or ``n > capacity``.
+            ValueError: on shape disagreement, non-finite values, values the GP cannot hold (targets, and
+                inputs without a feature module, above ``1e150`` in magnitude; inputs beyond the range of the
+                stored observation dtype) or ``n > capacity``.
         """
         X, Y = self._as_data(X, Y, "set_data")
         n = X.shape[0]
@@ -686,13 +734,15 @@ class GPPolicy(TensorDictModuleBase):
                 self.train_inputs[:n].copy_(X)
                 self.train_targets[:n].copy_(Y)
             self.num_data.fill_(n)
+            self.data_version.add_(1)
         self._data_version += 1
 
     def extend(self, X, Y) -> None:
         """Appends ``X`` ``[k, *obs_shape]`` and ``Y`` ``[k, action_dim]`` (or ``[k]`` when ``action_dim == 1``).
 
         Raises:
-            ValueError: on shape disagreement, non-finite values or when the capacity would be exceeded.
+            ValueError: on shape disagreement, non-finite values, values the GP cannot hold (see
+                :meth:`set_data`) or when the capacity would be exceeded.
         """
         X, Y = self._as_data(X, Y, "extend")
         k = X.shape[0]
@@ -716,6 +766,7 @@ class GPPolicy(TensorDictModuleBase):
             self.train_inputs[n : n + k].copy_(X)
             self.train_targets[n : n + k].copy_(Y)
             self.num_data.fill_(n + k)
+            self.data_version.add_(1)
         self._data_version += 1
         self._append_key = self._state_key() if append_only else None
 
@@ -779,7 +830,7 @@ class GPPolicy(TensorDictModuleBase):
 
     def _state_key(self) -> tuple:
         """Versions and storages of the data/statistics buffers and of the feature module's tensors."""
-        key = [self._data_version]
+        key = [self._data_version, int(self.data_version)]
         for t in self._buffers.values():
             key.append(t._version)
             key.append(t.data_ptr())
@@ -893,6 +944,12 @@ class GPPolicy(TensorDictModuleBase):
                         **hp,
                     )
                     break
+                except NanError as err:  # no jitter helps: the data or hyperparameters are out of range
+                    raise ValueError(
+                        f"GPPolicy: the kernel matrix of the {n_data} training points contains NaN ({err}): the training "
+                        "inputs or the hyperparameters are out of the range float64 can handle. Rescale the "
+                        "observations and targets, then set_data() and fit() again."
+                    ) from err
                 except NotPSDError as err:  # pragma: no cover - needs pathological hyperparameters
                     last_error = err
             else:  # pragma: no cover
@@ -921,6 +978,14 @@ class GPPolicy(TensorDictModuleBase):
 
     def _predict_stacked(self, x: torch.Tensor, name: str) -> torch.Tensor:
         """``[3, *batch, m]`` (loc, scale, latent_scale) in the output dtype. Call under no_grad."""
+        if x.ndim == 0:
+            expected = self._obs_shape if self._obs_shape is not None else "the observation shape"
+            raise ValueError(
+                f"GPPolicy: the input {name} is a scalar (shape ()); it must have shape [..., *obs_shape], obs_shape = "
+                f"{expected} (e.g. [{self.input_dim}] for one observation)."
+            )
+        if x.is_complex():
+            raise ValueError(f"GPPolicy: the input {name} must be real, got dtype {x.dtype}.")
         if self.check_finite and x.is_floating_point():
             self._check_finite(x, name)
         predictor = self._predictor
@@ -963,6 +1028,12 @@ class GPPolicy(TensorDictModuleBase):
                 )
         out = _call_with_threads(self._threads_for(f.shape[0], 64), predictor.stacked, f)  # [3, m, N] float64
         out_dtype = x.dtype if x.is_floating_point() else torch.get_default_dtype()
+        if out.numel():
+            # never a silent nan/inf in loc/scale: one reduction (nan propagates through amax)
+            big = out.abs().amax().item()
+            limit = torch.finfo(out_dtype).max
+            if not big <= limit:
+                self._refuse_output(big, limit, out_dtype, name)
         if out_dtype != torch.float64:
             out = out.to(out_dtype)
         out = out.transpose(1, 2)  # [3, N, m]
@@ -972,6 +1043,19 @@ class GPPolicy(TensorDictModuleBase):
             out = out.reshape(3, *batch_shape, self.action_dim)
         return out
 
+    def _refuse_output(self, big: float, limit: float, out_dtype: torch.dtype, name: str) -> None:
+        if math.isfinite(big):
+            raise ValueError(
+                f"GPPolicy: the prediction at the input {name} has values of magnitude up to {big:.3g}, which do not fit "
+                f"in {out_dtype} (the output dtype follows the observation dtype; largest finite value {limit:.3g}): "
+                "pass float64 observations, or rescale the targets."
+            )
+        raise ValueError(
+            f"GPPolicy: the prediction at the input {name} is not finite (nan/inf): the input, the training data or "
+            "the hyperparameters are beyond what the GP's float64 arithmetic can hold. Rescale the observations and "
+            "targets (then set_data() and fit() again)."
+        )
+
     def predict(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Predictive ``(loc, scale, latent_scale)`` at observations ``x`` ``[*batch, *obs_shape]``.
 
@@ -979,7 +1063,9 @@ class GPPolicy(TensorDictModuleBase):
         integer ``x``), in output units: the mean, ``sqrt(var_f + noise)`` and ``sqrt(var_f)``.
 
         Raises:
-            ValueError: for non-finite inputs or inputs of the wrong shape.
+            ValueError: for non-finite inputs, inputs of the wrong shape, or predictions that are not finite or
+                do not fit in the output dtype (e.g. commands of 1e5 for float16 observations): never a silent
+                nan/inf in ``loc``/``scale``. :meth:`forward` raises the same.
         """
         x = torch.as_tensor(x, device=self.device)
         with torch.no_grad():
@@ -1128,9 +1214,13 @@ class GPPolicy(TensorDictModuleBase):
         return x_mean, x_std
 
     def _target_statistics(self, Y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(mean, std)`` standardizing the targets ``Y`` ``[n, m]``, by the policy's rules."""
+        """``(mean, std)`` standardizing the targets ``Y`` ``[n, m]``, by the policy's rules.
+
+        A target constant to rounding (std at most ``1e-12 |mean|``) gets std 1; targets in tiny units
+        (e.g. std ``1e-30``) are standardized like any others, so the predictive std stays in their units.
+        """
         y_mean, y_std = Y.mean(0), Y.std(0, correction=0)
-        y_std = torch.where(y_std > 1e-12 * y_mean.abs().clamp_min(1.0), y_std, torch.ones_like(y_std))
+        y_std = torch.where(y_std > (1e-12 * y_mean.abs()).clamp_min(_TINY_TARGET_STD), y_std, torch.ones_like(y_std))
         if self.target_scale is not None:
             y_mean, y_std = torch.zeros_like(y_mean), torch.full_like(y_std, self.target_scale)
         if self.mean == "linear" and not self.mean_bias:
@@ -1259,6 +1349,7 @@ class GPPolicy(TensorDictModuleBase):
             )
             with torch.no_grad():
                 self.num_fits.add_(1)
+        self.data_version.add_(1)
         self._data_version += 1
         self.last_fit = result
         return result
@@ -1411,6 +1502,8 @@ class GPPolicy(TensorDictModuleBase):
                     f"in this module: construct the module with the same capacity (state_dict capacity "
                     f"{incoming.shape[0]}, this module {self.capacity}) and observation shape."
                 )
+        if prefix + "data_version" not in state_dict:  # written before data_version existed
+            state_dict[prefix + "data_version"] = self.data_version.clone()
         if self.max_exact_points is not None:
             for name in ("inducing_inputs", "num_inducing"):
                 if prefix + name not in state_dict:  # written without max_exact_points: nothing chosen yet
@@ -1457,7 +1550,10 @@ class GPPolicy(TensorDictModuleBase):
                            for k, v in self.state_dict().items()},
             "data_rows": self.n_data,
         }
-        torch.save(payload, str(path))
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp")  # a kill leaves the old file or the new one, never half of one
+        torch.save(payload, str(tmp))
+        os.replace(tmp, path)
 
     @classmethod
     def load(cls, path: str | Path, feature: nn.Module | None = None, *, device: torch.device | str | None = None) -> "GPPolicy":
@@ -1480,6 +1576,13 @@ class GPPolicy(TensorDictModuleBase):
                 f"GPPolicy.load({str(path)!r}): refusing to load: the file contains objects other than tensors and "
                 "plain Python values (torch.load(weights_only=True) rejected it). Files written by GPPolicy.save() "
                 f"never do; this one was written by something else or was tampered with. ({_short(err)})"
+            ) from err
+        except FileNotFoundError:
+            raise
+        except (RuntimeError, OSError, EOFError, ValueError) as err:
+            raise ValueError(
+                f"GPPolicy.load({str(path)!r}): the file is truncated or corrupted ({type(err).__name__}: "
+                f"{_short(err)}); write it again with GPPolicy.save()."
             ) from err
         if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
             raise ValueError(f"GPPolicy.load({str(path)!r}): not a GPPolicy file (written by GPPolicy.save()).")
@@ -1536,6 +1639,17 @@ class GPPolicy(TensorDictModuleBase):
             f"input_dim={self.input_dim}, action_dim={self.action_dim}, mean={self.mean!r}, "
             f"action_mapping={self.action_mapping!r}, n_data={self.n_data}, capacity={self.capacity}"
         )
+
+
+def _zeros(shape: tuple[int, ...], dtype: torch.dtype, option: str, device=None) -> torch.Tensor:
+    """``torch.zeros(shape)``, or a ``ValueError`` naming the constructor option that sized it when it cannot be allocated."""
+    try:
+        return torch.zeros(shape, dtype=dtype, device=device)
+    except (RuntimeError, MemoryError, OverflowError, TypeError) as err:
+        raise ValueError(
+            f"GPPolicy({option}={shape[0]}): cannot allocate a buffer of shape {tuple(shape)} ({dtype}): {_short(err)}. The buffers "
+            f"are allocated in full at construction; lower {option}."
+        ) from err
 
 
 def _call_with_threads(threads: int | None, fn, *args):
