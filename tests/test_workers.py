@@ -169,3 +169,17 @@ def test_ray_address_reaches_ray_init():
 def test_resume_with_workers_is_refused(tmp_path):
     with pytest.raises(ValueError, match="num_workers"):
         run_recipe(_recipe_cfg(num_workers=2), tmp_path, resume=True)
+
+
+@pytest.mark.slow
+def test_one_ray_worker_runs_checkpoints_and_refuses_resume(tmp_path):
+    ray = pytest.importorskip("ray")
+    try:
+        results = run_recipe(_recipe_cfg(num_workers=1, backend="ray"), tmp_path)
+    finally:
+        if ray.is_initialized():
+            ray.shutdown()
+    assert results["train"]["backend"] == "ray" and results["train"]["num_envs"] == 1
+    assert (tmp_path / "checkpoint" / "checkpoint.pt").exists()  # saved without the (remote) env state
+    with pytest.raises(ValueError, match="collector.backend=ray"):
+        run_recipe(_recipe_cfg(num_workers=1, backend="ray"), tmp_path, resume=True)

@@ -164,11 +164,11 @@ def run_recipe(cfg: Mapping[str, Any], run_dir: str | Path, *, resume: bool = Fa
     collector_cfg = cfg.get("collector", {}) or {}
     num_envs = num_envs_option(collector_cfg)  # > 1: a fleet of envs sharing the expert
     workers = workers_options(collector_cfg)  # > 1 worker, or ray: TorchRL's multi-process / Ray collector
-    if resume and workers["num_workers"] > 1:
+    in_process = workers["num_workers"] == 1 and workers["backend"] == "multiprocessing"
+    if resume and not in_process:
         raise ValueError(WORKERS_RESUME_ERROR)
     if resume and num_envs > 1:
         raise ValueError(BATCHED_RESUME_ERROR)
-    in_process = workers["num_workers"] == 1 and workers["backend"] == "multiprocessing"
     all_envs = num_envs * workers["num_workers"]
     total_frames, refit_every = collection_budget(cfg, protocol)
     device = cfg.get("device") or "cpu"

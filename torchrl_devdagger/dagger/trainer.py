@@ -39,10 +39,11 @@ BATCHED_RESUME_ERROR = (
 )
 
 WORKERS_RESUME_ERROR = (
-    "resume is not supported for a run over several workers (collector.num_workers > 1): the envs, "
+    "resume is not supported for a run on collector workers (collector.num_workers > 1 or collector.backend=ray): the envs, "
     "experts and gates live in the worker processes, whose runtime state the checkpoint does not hold. "
-    "Rerun from scratch, or use collector.num_workers=1 for resumable runs (the checkpoints of a "
-    "multi-worker run still hold the novice, the dataset and the results so far)."
+    "Rerun from scratch, or collect in-process (collector.num_workers=1, collector.backend=multiprocessing) "
+    "for resumable runs (the checkpoints of a run on workers still hold the novice, the dataset and the "
+    "results so far)."
 )
 
 
@@ -249,7 +250,7 @@ class DAggerTrainer:
         if resume:
             if self.run_dir is None:
                 raise ValueError("resume=True needs run_dir, the folder of the run to continue.")
-            if self.num_workers > 1:
+            if self.env_factories is not None:
                 raise ValueError(WORKERS_RESUME_ERROR)
             if self.batched:
                 raise ValueError(BATCHED_RESUME_ERROR)
@@ -477,7 +478,8 @@ class DAggerTrainer:
             "labels_since_refit": self._labels_since_refit,
             "logger": self.logger.state_dict() if hasattr(self.logger, "state_dict") else None,
         }
-        if collector is not None and not self.batched:  # a fleet's env state is not snapshotted
+        if collector is not None and self.env_factories is None and not self.batched:
+            # in-process single env only: a fleet's or a worker's env state is not snapshotted
             carrier = collector._carrier.exclude("collector")
             state["env"] = {
                 "gym": gym_env_state(self.env),
