@@ -166,6 +166,11 @@ class DAggerTrainer:
     :class:`~torchrl_devdagger.dagger.FleetGate` budget is per worker, a warm-up is counted per
     worker). ``resume=True`` with workers raises.
 
+    An expert that gives up (an :class:`~torchrl_devdagger.experts.ExpertUnavailableError` inside
+    the :class:`ExpertQueryTransform`, which then flags the step ``("next", "expert_failed")`` and
+    stops querying): the trainer stores the batch as usual, writes a checkpoint holding every label
+    so far (the batch in flight included) and raises the error, with a note on how to resume.
+
     Args:
         env (EnvBase or sequence of callables): a single env, or a batched env with a 1-D batch (N
             envs), with an :class:`ExpertQueryTransform`; or the env factories of the workers.
