@@ -17,11 +17,8 @@ rate), dagger_0.995, dagger_0.999, dagger_mlp, bc_gp, bc_gp_paper, bc_mlp. Runs 
 """
 from __future__ import annotations
 
-from pathlib import Path
-
-from torchrl_devdagger.tables import Row, table_cli
-
-CONF = Path(__file__).resolve().parent / "conf"
+from compose import CONF
+from tables import Row, table_cli
 
 ROWS = {
     "devdagger": Row("DevDAgger (this project's GP novice and gate)", "devdagger"),

@@ -16,11 +16,8 @@ Rows: see ``ROWS`` below (``--rows`` takes their keys). Runs go under --runs (de
 """
 from __future__ import annotations
 
-from pathlib import Path
-
-from torchrl_devdagger.tables import Row, table_cli
-
-CONF = Path(__file__).resolve().parent / "conf"
+from compose import CONF
+from tables import Row, table_cli
 PIX = ("env.from_pixels=true",)
 # Visual DevDAgger's collection: the expert drives (and labels) the first episode, and a uniform
 # random action replaces the executed one 20% of the time (DART-style), so the gate sees the

@@ -11,7 +11,10 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_devdagger.dagger import EnsembleLearner, QuantileGate, WarmupGate, make_gate
-from torchrl_devdagger.factories import check_config, make_gate_from_config, make_learner
+from builders import compose, run_recipe
+from torchrl_devdagger.config import RecipeConfig
+from torchrl_devdagger import factories
+from torchrl_devdagger.factories import make_learner
 from torchrl_devdagger.modules import FeatureScaling, MLPEnsemble
 
 
@@ -115,7 +118,7 @@ def test_quantile_gate_options_are_checked(options, field):
 
 
 def test_quantile_gate_from_config_with_warmup():
-    gate = make_gate_from_config({"name": "quantile", "rate": 0.03, "std": "latent", "window": 200, "warmup_steps": 20}, seed=0)
+    gate = factories.make_gate({"name": "quantile", "rate": 0.03, "std": "latent", "window": 200, "warmup_steps": 20}, seed=0)
     assert isinstance(gate, WarmupGate) and gate.steps == 20
     assert isinstance(gate.gate, QuantileGate) and gate.gate.std_key == "latent_scale" and gate.gate.rate == 0.03
 
@@ -214,11 +217,7 @@ def test_ensemble_state_dict_round_trip_gives_identical_outputs_and_next_refit()
 
 
 def test_make_learner_builds_the_ensemble_from_its_yaml():
-    from omegaconf import OmegaConf
-
-    from torchrl_devdagger.tables import CONF
-
-    cfg = OmegaConf.to_container(OmegaConf.load(CONF / "novice" / "ensemble.yaml"))
+    cfg = compose("devdagger", ["novice=ensemble"])["novice"]
     learner = make_learner(cfg, seed=3)
     assert isinstance(learner, EnsembleLearner) and learner.members == 5 and learner.mirror and learner.seed == 3
     assert [layer.weight.shape[-1] for layer in learner.ensemble.layers] == [32, 32, 1]
@@ -227,7 +226,7 @@ def test_make_learner_builds_the_ensemble_from_its_yaml():
     with pytest.raises(ValueError, match="novice.members"):
         make_learner({**cfg, "members": 1})
     with pytest.raises(ValueError, match="state inputs"):
-        make_learner(cfg, env_cfg={"from_pixels": True})
+        make_learner(cfg, env={"from_pixels": True})
 
 
 # ------------------------------------------------------------------ recipes
@@ -237,15 +236,11 @@ ENSEMBLE = ["protocol=paper", "novice=ensemble", "gate=quantile", "gate.std=pred
 
 
 def _compose(overrides):
-    from torchrl_devdagger.tables import CONF, _compose
-
-    return _compose("devdagger", [*overrides, *TINY], CONF)
+    return compose("devdagger", [*overrides, *TINY])
 
 
 @pytest.mark.parametrize("overrides", [THRIFTY, ENSEMBLE], ids=["devdagger_quantile", "ensemble_quantile"])
 def test_recipe_end_to_end(tmp_path, overrides):
-    from torchrl_devdagger.recipe import run_recipe
-
     results = run_recipe(_compose(overrides), tmp_path)
     on_disk = json.loads((tmp_path / "results.json").read_text())
     assert on_disk["expert_labels"] == results["expert_labels"]
@@ -264,12 +259,12 @@ def test_recipe_end_to_end(tmp_path, overrides):
 def test_config_checks_for_the_baselines(tmp_path):
     cfg = _compose(ENSEMBLE)
     with pytest.raises(ValueError, match="state inputs"):
-        check_config({**cfg, "env": {**cfg["env"], "from_pixels": True}})
+        RecipeConfig.from_dict({**cfg, "env": {**cfg["env"], "from_pixels": True}})
     with pytest.raises(ValueError, match="gate.name='uncertainty'"):
-        check_config(_compose(["protocol=paper", "novice=ensemble"]))
+        RecipeConfig.from_dict(_compose(["protocol=paper", "novice=ensemble"]))
     with pytest.raises(ValueError, match=r"gate\.rate"):
-        check_config({**cfg, "gate": {**cfg["gate"], "rate": 0.0}})
+        RecipeConfig.from_dict({**cfg, "gate": {**cfg["gate"], "rate": 0.0}})
     with pytest.raises(ValueError, match=r"novice\.members"):
-        check_config({**cfg, "novice": {**cfg["novice"], "members": 1}})
-    check_config(cfg)
-    check_config(_compose(THRIFTY))
+        RecipeConfig.from_dict({**cfg, "novice": {**cfg["novice"], "members": 1}})
+    RecipeConfig.from_dict(cfg)
+    RecipeConfig.from_dict(_compose(THRIFTY))

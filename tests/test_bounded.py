@@ -19,6 +19,7 @@ from torchrl_devdagger.dagger import (
 from torchrl_devdagger.dagger.dataset import WHEN_FULL, LowestStdWriter
 from torchrl_devdagger.envs import make_cartpole_env
 from torchrl_devdagger.experts import PIDExpert
+from builders import compose, make_trainer, query_env, run_until
 from torchrl_devdagger.factories import make_dataset
 from torchrl_devdagger.modules import FeatureScaling, GPPolicy
 
@@ -139,12 +140,8 @@ def test_dumps_and_loads_round_trip_after_eviction(tmp_path, when_full):
 
 # ------------------------------------------------------------------ config and capacity
 def test_make_dataset_reads_when_full_and_the_recipes_keep_error():
-    from omegaconf import OmegaConf
-
-    from torchrl_devdagger.tables import CONF
-
     for recipe in ("devdagger", "dagger", "bc"):
-        group = OmegaConf.load(CONF / f"{recipe}.yaml")["dataset"]
+        group = compose(recipe)["dataset"]
         assert group["when_full"] == "error", recipe
         assert make_dataset(group, total_frames=100).when_full == "error"
     dataset = make_dataset({"max_size": 20, "when_full": "drop_lowest_std"}, total_frames=1000)
@@ -178,13 +175,11 @@ def test_gp_capacity_covers_the_cap_plus_one_refit_period():
 # ------------------------------------------------------------------ long runs
 def _trainer(run_dir=None, *, when_full, frames=600, max_size=50, refit_every=30, gate=None, mirror=True, resume=False):
     torch.manual_seed(0)
-    env = make_cartpole_env(max_steps=100, seed=0)
-    env.append_transform(ExpertQueryTransform(PIDExpert(), gate or AlwaysQuery()))
+    env = query_env(gate or AlwaysQuery())
     learner = GPLearner(_gp(capacity=GPLearner(_gp(1), mirror=mirror).required_capacity(max_size, refit_every)), mirror=mirror)
     dataset = make_dataset({"max_size": max_size, "when_full": when_full}, total_frames=frames,
                            learner=learner, labels_between_refits=refit_every)
-    return DAggerTrainer(env, learner, dataset, total_frames=frames, refit_every=refit_every, progress=False,
-                         run_dir=run_dir, resume=resume)
+    return make_trainer(env, learner, dataset, total_frames=frames, refit_every=refit_every, run_dir=run_dir, resume=resume)
 
 
 @pytest.mark.parametrize("when_full", ["drop_oldest", "drop_lowest_std"])
@@ -237,14 +232,7 @@ def test_resume_after_eviction_gives_the_same_dataset_and_novice(tmp_path, when_
     reference.train()
     assert reference.dataset.evicted > 0, "the run must evict for this test to mean anything"
 
-    partial = _trainer(tmp_path / "b", **options)
-    collector = partial._make_collector(300)
-    for data in collector:  # an interrupted run: stops after 180 steps
-        if partial._process_batch(data):
-            partial.save(collector)
-        if partial.result.frames >= 180:
-            break
-    collector.shutdown()
+    partial = run_until(_trainer(tmp_path / "b", **options), 180)  # an interrupted run: stops after 180 steps
     assert partial.dataset.evicted > 0
 
     resumed = _trainer(tmp_path / "b", resume=True, **options)

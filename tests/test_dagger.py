@@ -28,7 +28,7 @@ from torchrl_devdagger.envs import make_cartpole_env
 from torchrl_devdagger.experts import PIDExpert
 from torchrl_devdagger.modules import FeatureScaling, GPPolicy
 
-from test_experts import _reference_pid_labels
+from builders import make_trainer, query_env, reference_pid_labels, run_until
 
 
 # ------------------------------------------------------------------ stubs
@@ -194,7 +194,7 @@ def test_pid_labels_are_right_under_sparse_gating():
     data = env.rollout(300, StubPolicy([0.1]), break_when_any_done=False)
     thetas = data["observation"][:, 2].numpy()
     starts = (data["step_count"].squeeze(-1) == 0).numpy()
-    reference = _reference_pid_labels(thetas, starts)
+    reference = reference_pid_labels(thetas, starts)
     queried = data["next", "expert_queried"].squeeze(-1).numpy()
     assert 10 <= queried.sum() <= 60 and starts.sum() >= 2
     np.testing.assert_allclose(
@@ -260,12 +260,8 @@ def test_dataset_refuses_non_finite_and_overflow():
 # ------------------------------------------------------------------ trainer
 def _trainer(run_dir=None, *, frames=300, gate=None, learner=None, resume=False, expert=None, refit_every=30):
     torch.manual_seed(0)
-    env = make_cartpole_env(max_steps=100, seed=0)
-    env.append_transform(ExpertQueryTransform(expert or PIDExpert(), gate or UncertaintyGate(0.7)))
-    return DAggerTrainer(
-        env, learner or GPLearner(_gp()), LabelledReplayBuffer(1000), total_frames=frames,
-        refit_every=refit_every, progress=False, run_dir=run_dir, resume=resume,
-    )
+    return make_trainer(query_env(gate, expert), learner or GPLearner(_gp()), LabelledReplayBuffer(1000), total_frames=frames,
+                        refit_every=refit_every, run_dir=run_dir, resume=resume)
 
 
 def test_trainer_devdagger_asks_less_than_it_collects(tmp_path):
@@ -283,14 +279,14 @@ def test_trainer_devdagger_asks_less_than_it_collects(tmp_path):
 def test_threshold_follows_each_refit():
     trainer = _trainer(frames=240, gate=UncertaintyGate(0.7))
     seen = []
-    original = trainer._process_batch
+    original = trainer.store
 
     def spy(data):
         # The threshold of a batch is that of the novice collecting it.
         seen.append((data["next", "query_threshold"][-1].item(), 0.7 * trainer.learner.module.prior_std.item()))
         return original(data)
 
-    trainer._process_batch = spy
+    trainer.store = spy
     trainer.train()
     for in_force, expected in seen[1:]:
         assert in_force == pytest.approx(expected, rel=1e-5)
@@ -311,14 +307,7 @@ def test_resume_gives_the_same_dataset_and_novice(tmp_path):
     reference = _trainer(tmp_path / "a", frames=420)
     reference.train()
 
-    partial = _trainer(tmp_path / "b", frames=420)
-    collector = partial._make_collector(420)
-    for data in collector:  # an interrupted run: stops after 240 steps
-        if partial._process_batch(data):
-            partial.save(collector)
-        if partial.result.frames >= 240:
-            break
-    collector.shutdown()
+    partial = run_until(_trainer(tmp_path / "b", frames=420), 240)  # an interrupted run: stops after 240 steps
     assert 0 < partial.result.frames < 420
 
     resumed = _trainer(tmp_path / "b", frames=420, resume=True)

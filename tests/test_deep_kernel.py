@@ -1,4 +1,4 @@
-"""Tests of deep kernel learning (GPPolicy.fit(train_feature=True), fit_deep_kernel) on synthetic images."""
+"""Tests of deep kernel learning (fit_deep_kernel) on synthetic images."""
 from __future__ import annotations
 
 import math
@@ -9,7 +9,7 @@ from linear_operator.utils.errors import NotPSDError
 from tensordict import TensorDict
 from torch import nn
 
-import torchrl_devdagger.modules.deep_kernel as dk
+import torchrl_devdagger.modules.gp.deep_kernel as dk
 from torchrl_devdagger.modules import (
     DeepKernelFit,
     DeepKernelFitResult,
@@ -20,7 +20,9 @@ from torchrl_devdagger.modules import (
     fit_deep_kernel,
     recompute_batchnorm_statistics,
 )
-from torchrl_devdagger.modules.deep_kernel import _temporal_infonce
+from torchrl_devdagger.modules.gp.deep_kernel import _temporal_infonce
+from torchrl_devdagger.modules.gp.deep_kernel_data import Batches, subset_rows
+from torchrl_devdagger.modules.gp.training_set import training_features
 
 S = 16  # small images (6 x 16 x 16, 2 blocks) keep the suite fast
 
@@ -90,7 +92,7 @@ def test_joint_training_lowers_the_loss_and_changes_the_encoder(batch_size):
     Xt, post, _ = _squares(100, gen)
     rmse0 = (policy.predict(Xt)[0].double() - _label(post)).square().mean().sqrt()
     before = {k: v.clone() for k, v in policy.feature.state_dict().items()}
-    result = policy.fit(train_feature=True, max_iterations=60, batch_size=batch_size, seed=0)
+    result = fit_deep_kernel(policy, max_iterations=60, batch_size=batch_size, seed=0)
     assert isinstance(result, DeepKernelFitResult) and result.success, result.message
     assert policy.last_fit is result
     assert result.loss < gp_only.loss - 0.5, (gp_only.loss, result.loss)
@@ -105,15 +107,15 @@ def test_joint_training_lowers_the_loss_and_changes_the_encoder(batch_size):
 
 def test_spectral_residual_encoder_trains():
     policy, X, pos, gen = _policy(architecture="spectral_residual")
-    first = policy.fit(train_feature=True, iterations=0)  # GP only, on eval-mode latents
-    result = policy.fit(train_feature=True, max_iterations=60, batch_size=None)
+    first = fit_deep_kernel(policy, iterations=0)  # GP only, on eval-mode latents
+    result = fit_deep_kernel(policy, max_iterations=60, batch_size=None)
     assert first.success and result.success, result.message
     assert result.loss < first.loss - 0.3
 
 
 def test_cached_latents_are_the_eval_mode_latents():
     policy, X, pos, gen = _policy(n=48)
-    result = policy.fit(train_feature=True, max_iterations=15, batch_size=16)
+    result = fit_deep_kernel(policy, max_iterations=15, batch_size=16)
     assert result.success, result.message
     Xt = _squares(7, gen)[0]
     rebuilds = policy.cache_rebuilds
@@ -125,7 +127,7 @@ def test_cached_latents_are_the_eval_mode_latents():
     with torch.no_grad():
         fresh = enc(X).double()
     enc.train()
-    torch.testing.assert_close(policy._train_features(), fresh, rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(training_features(policy), fresh, rtol=1e-6, atol=1e-7)
     policy.invalidate_cache()
     loc2, scale2, _ = policy.predict(Xt)
     assert policy.cache_rebuilds == rebuilds + 1
@@ -144,7 +146,7 @@ def test_cached_latents_are_the_eval_mode_latents():
 
 def test_prediction_of_one_sample_does_not_depend_on_its_batch():
     policy, X, pos, gen = _policy(n=40)
-    assert policy.fit(train_feature=True, max_iterations=10, batch_size=16).success
+    assert fit_deep_kernel(policy, max_iterations=10, batch_size=16).success
     Xt = _squares(9, gen)[0]
     alone = policy(TensorDict(pixels=Xt[0], batch_size=[]))
     batch = policy(TensorDict(pixels=Xt, batch_size=[9]))
@@ -155,7 +157,7 @@ def test_prediction_of_one_sample_does_not_depend_on_its_batch():
 @pytest.mark.parametrize("architecture", ["plain", "spectral_residual"])
 def test_std_from_pixels_is_higher_on_unfamiliar_frames(architecture):
     policy, X, pos, gen = _policy(architecture=architecture, xrange=(0.0, 0.45))  # squares in the left half
-    assert policy.fit(train_feature=True, max_iterations=60, batch_size=None).success
+    assert fit_deep_kernel(policy, max_iterations=60, batch_size=None).success
     familiar = _squares(50, gen, (0.0, 0.45))[0]
     right_half = _squares(50, gen, (0.6, 1.0))[0]
     inverted = 1.0 - familiar[:10]
@@ -170,10 +172,10 @@ def test_std_from_pixels_is_higher_on_unfamiliar_frames(architecture):
 
 def test_repeated_refits_warm_start_after_extend():
     policy, X, pos, gen = _policy(n=40)
-    first = policy.fit(train_feature=True, max_iterations=20, batch_size=16)
+    first = fit_deep_kernel(policy, max_iterations=20, batch_size=16)
     Xn, pn, _ = _squares(8, gen)
     policy.extend(Xn, _label(pn))
-    second = policy.fit(train_feature=True, max_iterations=20, batch_size=16)
+    second = fit_deep_kernel(policy, max_iterations=20, batch_size=16)
     assert first.success and second.success and second.n_data == 48
     assert int(policy.num_fits) == 2
 
@@ -183,7 +185,7 @@ def test_seeded_fits_are_reproducible():
     for _ in range(2):
         torch.manual_seed(3)
         policy, X, pos, gen = _policy(n=40)
-        res = policy.fit(train_feature=True, max_iterations=12, batch_size=16, seed=7)
+        res = fit_deep_kernel(policy, max_iterations=12, batch_size=16, seed=7)
         results.append((res.history, policy.predict(X[:5])[0]))
     assert results[0][0] == pytest.approx(results[1][0], rel=1e-6)
     torch.testing.assert_close(results[0][1], results[1][1])
@@ -194,13 +196,13 @@ def test_frozen_parameters_stay_fixed_and_other_feature_modules_work():
     frozen = policy.feature.conv[0].weight
     frozen.requires_grad_(False)
     before = frozen.clone()
-    assert policy.fit(train_feature=True, max_iterations=10, batch_size=16).success
+    assert fit_deep_kernel(policy, max_iterations=10, batch_size=16).success
     assert torch.equal(frozen, before)
     # any nn.Module feature (here with dropout, no batch norm) trains too
     net = nn.Sequential(nn.Flatten(), nn.Linear(6 * S * S, 16), nn.Tanh(), nn.Dropout(0.1), nn.Linear(16, 3))
     other = GPPolicy(3, feature=net, capacity=64)
     other.set_data(X, _label(pos))
-    res = other.fit(train_feature=True, max_iterations=20)
+    res = fit_deep_kernel(other, max_iterations=20)
     assert res.success and res.best_loss < res.initial_loss
 
 
@@ -223,7 +225,7 @@ def test_state_regression_aux_loss_makes_latents_encode_the_state():
         policy = GPPolicy(4, feature=enc, capacity=64)
         policy.set_data(X, Y)
         kwargs = dict(aux_targets=pos) if aux else {}
-        res = policy.fit(train_feature=True, max_iterations=60, batch_size=None, **kwargs)
+        res = fit_deep_kernel(policy, max_iterations=60, batch_size=None, **kwargs)
         assert res.success, res.message
         assert ("state" in res.aux) == aux
         Xt, post, _ = _squares(100, gen)
@@ -245,7 +247,7 @@ def test_state_regression_without_head_ties_latents_to_the_state():
     X, pos, _ = _squares(64, gen)
     policy = GPPolicy(2, feature=PixelEncoder(2, image_size=S, blocks=2), capacity=64)
     policy.set_data(X, torch.sin(2 * math.pi * pos[:, :1]).double())
-    res = policy.fit(train_feature=True, max_iterations=80, batch_size=16, aux_targets=pos, state_weight=2.0)
+    res = fit_deep_kernel(policy, max_iterations=80, batch_size=16, aux_targets=pos, state_weight=2.0)
     assert res.success, res.message
     state = res.term_history["state"]
     assert len(state) == res.iterations and state[res.best_iteration] < 0.5 * state[0]
@@ -261,7 +263,7 @@ def test_temporal_contrastive_loss_on_unlabelled_pairs():
         policy = GPPolicy(4, feature=PixelEncoder(4, image_size=S, blocks=2), capacity=16)
         policy.set_data(X, _label(pos))
         kwargs = dict(unlabelled_pairs=pairs) if ssl else {}
-        res = policy.fit(train_feature=True, max_iterations=40, batch_size=None, **kwargs)
+        res = fit_deep_kernel(policy, max_iterations=40, batch_size=None, **kwargs)
         assert res.success, res.message
         za, zb = policy.transform_inputs(test_pairs[:, 0]), policy.transform_inputs(test_pairs[:, 1])
         held_out[ssl] = _temporal_infonce(za, zb, 1.0).item()
@@ -284,7 +286,7 @@ def test_infonce_is_low_for_matching_pairs():
 @pytest.mark.parametrize("failure", ["nan", "notpsd", "gp_fit"])
 def test_failure_restores_encoder_gp_and_statistics(monkeypatch, failure):
     policy, X, pos, gen = _policy(n=40)
-    assert policy.fit(train_feature=True, max_iterations=10, batch_size=16).success
+    assert fit_deep_kernel(policy, max_iterations=10, batch_size=16).success
     Xt = _squares(5, gen)[0]
     loc_before, scale_before, _ = policy.predict(Xt)
     snap = _snapshot(policy)
@@ -303,9 +305,9 @@ def test_failure_restores_encoder_gp_and_statistics(monkeypatch, failure):
 
         monkeypatch.setattr(dk, "exact_marginal_log_likelihood", broken)
     else:
-        monkeypatch.setattr(policy, "_fit", lambda *a, **k: (_ for _ in ()).throw(ValueError("forced GP failure")))
+        monkeypatch.setattr(dk, "fit_hyperparameters", lambda *a, **k: (_ for _ in ()).throw(ValueError("forced GP failure")))
     with pytest.warns(GPFitWarning, match="restored"):
-        result = policy.fit(train_feature=True, max_iterations=10, batch_size=16)
+        result = fit_deep_kernel(policy, max_iterations=10, batch_size=16)
     assert not result.success and math.isnan(result.loss)
     assert int(policy.num_fits) == fits
     _assert_same_state(policy, snap)
@@ -319,7 +321,7 @@ def test_collapsed_gp_is_restarted():
     policy, X, pos, gen = _policy(n=40)
     policy.gp.covar_module.outputscale = 1e-7  # everything explained as noise: no gradient to the features
     policy.gp.likelihood.noise = 0.5
-    result = policy.fit(train_feature=True, max_iterations=30, batch_size=None)
+    result = fit_deep_kernel(policy, max_iterations=30, batch_size=None)
     assert result.success and "restarted" in result.message
     assert result.best_loss < result.initial_loss
     assert policy.outputscale.item() > 1e-3 * policy.noise.item()
@@ -343,7 +345,7 @@ def test_batchnorm_recompute_is_exact_with_chunks():
 @pytest.mark.parametrize("architecture", ["plain", "spectral_residual"])
 def test_save_load_round_trip_after_deep_kernel_fit(tmp_path, architecture):
     policy, X, pos, gen = _policy(n=32, architecture=architecture)
-    assert policy.fit(train_feature=True, max_iterations=5, batch_size=16).success
+    assert fit_deep_kernel(policy, max_iterations=5, batch_size=16).success
     path = tmp_path / "visual_novice.pt"
     policy.save(path)
     loaded = GPPolicy.load(path, feature=PixelEncoder(**policy.feature.config()))
@@ -353,7 +355,7 @@ def test_save_load_round_trip_after_deep_kernel_fit(tmp_path, architecture):
 
 
 def test_minibatches_cover_every_point_each_epoch_without_repeats():
-    batches = dk._Batches(10, 4, torch.Generator().manual_seed(0), torch.device("cpu"))
+    batches = Batches(10, 4, torch.Generator().manual_seed(0), torch.device("cpu"))
     seen = torch.cat([batches.next() for _ in range(5)])  # 20 draws = 2 epochs
     for k in range(5):
         assert seen[4 * k : 4 * k + 4].unique().numel() == 4  # no repeat inside a batch, across epoch ends too
@@ -370,19 +372,19 @@ def test_options_and_inputs_are_validated():
     with pytest.raises(ValueError, match="state_weight"):
         DeepKernelFit(state_weight=-1.0)
     with pytest.raises(ValueError, match="unknown option.*'feature_learning_rate'"):
-        policy.fit(train_feature=True, feature_learning_rate=1e-3)
-    with pytest.raises(ValueError, match="without train_feature=True"):
+        fit_deep_kernel(policy, feature_learning_rate=1e-3)
+    with pytest.raises(ValueError, match=r"unexpected argument.*'feature_lr'.*fit_deep_kernel"):
         policy.fit(feature_lr=1e-3)
     with pytest.raises(ValueError, match=r"aux_targets.*\[n, k\].*n = 20"):
-        policy.fit(train_feature=True, aux_targets=torch.zeros(19, 2))
+        fit_deep_kernel(policy, aux_targets=torch.zeros(19, 2))
     with pytest.raises(ValueError, match="no state_head.*input_dim=4"):
-        policy.fit(train_feature=True, aux_targets=torch.zeros(20, 2))
+        fit_deep_kernel(policy, aux_targets=torch.zeros(20, 2))
     with pytest.raises(ValueError, match=r"unlabelled_pairs.*\[n_pairs, 2, 6, 16, 16\]"):
-        policy.fit(train_feature=True, unlabelled_pairs=torch.zeros(5, 6, S, S))
-    with pytest.raises(NotImplementedError, match="train_feature"):
-        GPPolicy(2, feature=FeatureScaling([0, 1])).fit(train_feature=True)
+        fit_deep_kernel(policy, unlabelled_pairs=torch.zeros(5, 6, S, S))
+    with pytest.raises(NotImplementedError, match="trainable feature module"):
+        fit_deep_kernel(GPPolicy(2, feature=FeatureScaling([0, 1])))
     with pytest.raises(RuntimeError, match="no training data"):
-        GPPolicy(4, feature=PixelEncoder(4, image_size=S, blocks=2)).fit(train_feature=True)
+        fit_deep_kernel(GPPolicy(4, feature=PixelEncoder(4, image_size=S, blocks=2)))
     # the options object and keyword overrides combine
     res = fit_deep_kernel(policy, options=DeepKernelFit(max_iterations=3, batch_size=None), patience=1)
     assert res.success and res.iterations <= 3
@@ -393,7 +395,7 @@ def test_deep_kernel_on_cuda():
     policy, X, pos, gen = _policy(n=40, state_head_dim=2)
     policy.to("cuda")
     pairs = _pairs(16, gen)
-    res = policy.fit(train_feature=True, max_iterations=10, batch_size=16, aux_targets=pos, unlabelled_pairs=pairs)
+    res = fit_deep_kernel(policy, max_iterations=10, batch_size=16, aux_targets=pos, unlabelled_pairs=pairs)
     assert res.success, res.message
     assert set(res.aux) == {"nll", "state", "ssl"}
     out = policy(TensorDict(pixels=X[:3].cuda(), batch_size=[3]))
@@ -418,10 +420,10 @@ def _record_mll_sizes(monkeypatch) -> list[int]:
 def test_subset_rows_contain_the_batch_and_no_repeats():
     gen = torch.Generator().manual_seed(0)
     batch = torch.tensor([7, 3, 11])
-    rows = dk._subset_rows(20, 8, batch, gen)
+    rows = subset_rows(20, 8, batch, gen)
     assert rows.shape == (8,) and torch.equal(rows[:3], batch) and rows.unique().numel() == 8
-    assert dk._subset_rows(20, 2, batch, gen).tolist() == [7, 3, 11]  # a larger batch is kept whole
-    full = dk._subset_rows(20, 8, None, gen)
+    assert subset_rows(20, 2, batch, gen).tolist() == [7, 3, 11]  # a larger batch is kept whole
+    full = subset_rows(20, 8, None, gen)
     assert full.shape == (8,) and full.unique().numel() == 8 and int(full.max()) < 20
 
 
@@ -430,7 +432,7 @@ def test_mll_subset_joint_loop_lowers_the_loss(monkeypatch):
     gp_only = policy.fit()
     assert gp_only.success
     sizes = _record_mll_sizes(monkeypatch)
-    result = policy.fit(train_feature=True, max_iterations=40, batch_size=8, mll_subset=24, seed=0)
+    result = fit_deep_kernel(policy, max_iterations=40, batch_size=8, mll_subset=24, seed=0)
     assert result.success, result.message
     assert sizes and set(sizes) == {24}  # every joint step: the batch of 8 plus 16 stale latents
     assert len(sizes) == result.iterations
@@ -438,7 +440,7 @@ def test_mll_subset_joint_loop_lowers_the_loss(monkeypatch):
     assert result.best_loss < result.initial_loss
     assert result.loss < gp_only.loss - 0.3, (gp_only.loss, result.loss)
     assert result.subset_size is None  # the policy has no fit_subset: the GP-only fit used all 64
-    assert policy._predictor.n == 64
+    assert policy.predictor.n == 64
 
 
 def test_policy_fit_subset_governs_the_joint_loop_and_final_fit(monkeypatch, tmp_path):
@@ -448,7 +450,7 @@ def test_policy_fit_subset_governs_the_joint_loop_and_final_fit(monkeypatch, tmp
     policy = GPPolicy(4, feature=enc, capacity=64, fit_subset=20)
     policy.set_data(X, _label(pos))
     sizes = _record_mll_sizes(monkeypatch)
-    result = policy.fit(train_feature=True, max_iterations=8, batch_size=None, seed=1)
+    result = fit_deep_kernel(policy, max_iterations=8, batch_size=None, seed=1)
     assert result.success, result.message
     assert set(sizes) == {20}  # full batch: a random 20 of the 48 encoded latents per step
     assert result.subset_size == 20 and "subset of 20 of 48" in result.message
@@ -465,7 +467,7 @@ def test_mll_subset_of_at_least_n_is_identical_to_none():
     for kwargs in ({}, {"mll_subset": 40}, {"mll_subset": 100}):
         torch.manual_seed(3)
         policy, X, pos, gen = _policy(n=40)
-        res = policy.fit(train_feature=True, max_iterations=8, batch_size=16, seed=7, **kwargs)
+        res = fit_deep_kernel(policy, max_iterations=8, batch_size=16, seed=7, **kwargs)
         assert res.success, res.message
         states.append((res.history, _snapshot(policy)))
     for history, snap in states[1:]:

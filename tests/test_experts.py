@@ -8,6 +8,7 @@ import pytest
 import torch
 from torchrl.envs import SerialEnv
 
+from builders import reference_pid_labels
 from torchrl_devdagger.envs import make_cartpole_env
 from torchrl_devdagger.experts import LQRExpert, PDExpert, PIDExpert, make_expert
 
@@ -40,18 +41,6 @@ def test_lqr_keeps_cart_centred_better_than_pid():
     assert drift["lqr"] < 0.5
 
 
-def _reference_pid_labels(thetas, starts, kp=0.1, ki=0.01, kd=0.5):
-    """The paper's PID, written out from PROTOCOLS.md in numpy."""
-    labels, integral, previous = [], 0.0, 0.0
-    for theta, start in zip(thetas, starts):
-        if start:
-            integral, previous = 0.0, theta
-        integral += theta
-        labels.append(kp * theta + ki * integral + kd * (theta - previous))
-        previous = theta
-    return np.array(labels)
-
-
 def _drive(env, steps, seed, labeller, query_prob):
     """Random actions; calls ``labeller`` every step, reads it on a random ``query_prob`` of them."""
     gen = torch.Generator().manual_seed(seed)
@@ -78,7 +67,7 @@ def test_pid_labels_identical_for_dense_and_sparse_queries():
     thetas, starts, dense_labels = dense
     assert starts.sum() >= 3, "the rollout should span several episodes"
     np.testing.assert_array_equal(sparse[0], thetas)  # same trajectory
-    reference = _reference_pid_labels(thetas, starts)
+    reference = reference_pid_labels(thetas, starts)
     np.testing.assert_allclose([dense_labels[t] for t in range(steps)], reference, rtol=1e-5, atol=1e-7)
     assert 10 <= len(sparse[2]) <= 60
     for t, label in sparse[2].items():
@@ -89,7 +78,7 @@ def test_pid_called_only_when_queried_is_wrong():
     """The authors' bug (PROTOCOLS.md defect 3): a PID advanced only on queries gives other labels."""
     env = make_cartpole_env(seed=3, max_steps=60)
     thetas, starts, _ = _drive(env, 200, seed=9, labeller=PIDExpert(), query_prob=1.0)
-    reference = _reference_pid_labels(thetas, starts)
+    reference = reference_pid_labels(thetas, starts)
     buggy_pid = PIDExpert(step_count_key="no_such_key")  # advances on every call it gets
     queried = np.arange(0, 200, 7)
     env = make_cartpole_env(seed=3, max_steps=60)
@@ -122,7 +111,7 @@ def test_pid_keeps_one_state_per_env_in_a_batch():
         _, td = env.step_and_maybe_reset(td)
     for i in range(3):
         thetas, starts = map(np.array, zip(*history[i]))
-        np.testing.assert_allclose(labels[i], _reference_pid_labels(thetas, starts), rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(labels[i], reference_pid_labels(thetas, starts), rtol=1e-5, atol=1e-7)
     env.close()
 
 
@@ -148,5 +137,5 @@ def test_pid_within_a_collector_style_rollout_matches_reference():
     thetas = data["observation"][:, 2].numpy()
     starts = (data["step_count"].squeeze(-1) == 0).numpy()
     np.testing.assert_allclose(
-        data["expert_action"].squeeze(-1).numpy(), _reference_pid_labels(thetas, starts), rtol=1e-5, atol=1e-7
+        data["expert_action"].squeeze(-1).numpy(), reference_pid_labels(thetas, starts), rtol=1e-5, atol=1e-7
     )

@@ -28,10 +28,11 @@ from torchrl_devdagger.envs import (
     make_env,
 )
 from torchrl_devdagger.experts import ExpertUnavailableError, PIDExpert, RetryingExpert
-from torchrl_devdagger.factories import env_options, make_expert_from_config
+from builders import cartpole_gp, compose, make_trainer
+from torchrl_devdagger.config import EnvConfig
+from torchrl_devdagger.factories import make_expert
 from torchrl_devdagger.modules import FeatureScaling, GPPolicy
 
-CONF = Path(__file__).resolve().parents[1] / "recipes" / "conf"
 
 
 # ------------------------------------------------------------------ non-finite observations
@@ -159,22 +160,17 @@ def test_the_guard_refuses_a_non_finite_reset_in_both_modes():
 
 
 def test_env_on_nonfinite_is_a_checked_config_field():
-    assert env_options({"on_nonfinite": "raise"}) == {"from_pixels": False}
-    assert env_options({"on_nonfinite": "skip_episode"})["on_nonfinite"] == "skip_episode"
+    assert EnvConfig.from_dict({"on_nonfinite": "raise"}).env_kwargs()["on_nonfinite"] == "raise"  # the default
+    assert EnvConfig.from_dict({"on_nonfinite": "skip_episode"}).env_kwargs()["on_nonfinite"] == "skip_episode"
     with pytest.raises(ValueError, match="env.on_nonfinite='skip'.*'raise', 'skip_episode'"):
-        env_options({"on_nonfinite": "skip"})
-
-
-def _gp():
-    return GPPolicy(2, 1, feature=FeatureScaling([2, 3], [100.0, 10.0]), obs_shape=(4,), action_mapping="discrete")
+        EnvConfig.from_dict({"on_nonfinite": "skip"})
 
 
 def _faulty_trainer(on_nonfinite: str, frames: int = 120):
     torch.manual_seed(0)
     env, guard = _env_with_fault(at_step=20, value=float("inf"), on_nonfinite=on_nonfinite)  # every episode
     env.append_transform(ExpertQueryTransform(PIDExpert(), UncertaintyGate(0.7)))
-    trainer = DAggerTrainer(env, GPLearner(_gp()), LabelledReplayBuffer(1000), total_frames=frames,
-                            refit_every=30, progress=False)
+    trainer = make_trainer(env, GPLearner(cartpole_gp()), LabelledReplayBuffer(1000), total_frames=frames, refit_every=30)
     return trainer, guard
 
 
@@ -343,22 +339,22 @@ def test_the_wrapper_has_the_experts_keys_and_controller_methods():
 
 
 def test_expert_timeout_and_retries_are_checked_config_fields():
-    assert type(make_expert_from_config({"name": "pid"})) is PIDExpert  # defaults: the bare expert
-    wrapped = make_expert_from_config({"name": "pd", "timeout_s": 2.5, "retries": 3})
+    assert type(make_expert({"name": "pid"})) is PIDExpert  # defaults: the bare expert
+    wrapped = make_expert({"name": "pd", "timeout_s": 2.5, "retries": 3})
     assert isinstance(wrapped, RetryingExpert) and (wrapped.timeout_s, wrapped.retries) == (2.5, 3)
     with pytest.raises(ValueError, match="expert.timeout_s=-1 .*null for no timeout"):
-        make_expert_from_config({"timeout_s": -1})
+        make_expert({"timeout_s": -1})
     with pytest.raises(ValueError, match="expert.retries=0.5 .*integer >= 0"):
-        make_expert_from_config({"retries": 0.5})
+        make_expert({"retries": 0.5})
 
 
 @pytest.mark.parametrize("recipe", ["devdagger", "dagger", "bc"])
 def test_the_recipe_configs_carry_the_new_fields_at_their_defaults(recipe):
-    cfg = yaml.safe_load((CONF / f"{recipe}.yaml").read_text())
+    cfg = compose(recipe)
     assert cfg["env"]["on_nonfinite"] == "raise"
     assert cfg["expert"]["timeout_s"] is None and cfg["expert"]["retries"] == 0
-    assert env_options(cfg["env"])["from_pixels"] is False
-    assert type(make_expert_from_config(cfg["expert"])) is PIDExpert
+    assert EnvConfig.from_dict(cfg["env"]).env_kwargs()["from_pixels"] is False
+    assert type(make_expert(cfg["expert"])) is PIDExpert
 
 
 # ------------------------------------------------------------------ the query transform when the expert gives up
@@ -429,8 +425,8 @@ def test_a_trainer_run_whose_expert_gives_up_stops_with_a_checkpoint_of_every_la
     env = make_cartpole_env(max_steps=100, seed=0)
     inner = DiesAt(45)  # the first episode lasts 100 steps under AlwaysQuery: the expert dies at step 45
     env.append_transform(ExpertQueryTransform(RetryingExpert(inner, retries=2), AlwaysQuery()))
-    trainer = DAggerTrainer(env, GPLearner(_gp()), LabelledReplayBuffer(1000), total_frames=300,
-                            refit_every=30, progress=False, run_dir=tmp_path)
+    trainer = make_trainer(env, GPLearner(cartpole_gp()), LabelledReplayBuffer(1000), total_frames=300, refit_every=30,
+                           run_dir=tmp_path)
     with pytest.warns(RuntimeWarning, match="expert is unavailable"), \
             pytest.raises(ExpertUnavailableError, match="expert host down") as caught:
         trainer.train()
@@ -439,9 +435,9 @@ def test_a_trainer_run_whose_expert_gives_up_stops_with_a_checkpoint_of_every_la
     assert trainer.result.expert_labels == len(trainer.dataset) == 45
     state, _ = load_checkpoint(tmp_path)
     assert state["result"]["expert_labels"] == 45 and state["result"]["frames"] == trainer.result.frames == 60
-    resumed = DAggerTrainer(make_cartpole_env(max_steps=100, seed=0).append_transform(
-        ExpertQueryTransform(PIDExpert(), AlwaysQuery())), GPLearner(_gp()), LabelledReplayBuffer(1000),
-        total_frames=300, refit_every=30, progress=False, run_dir=tmp_path, resume=True)
+    resumed = make_trainer(make_cartpole_env(max_steps=100, seed=0).append_transform(
+        ExpertQueryTransform(PIDExpert(), AlwaysQuery())), GPLearner(cartpole_gp()), LabelledReplayBuffer(1000),
+        total_frames=300, refit_every=30, run_dir=tmp_path, resume=True)
     result = resumed.train()
     assert result.frames == 300 and result.expert_labels == 45 + 240
     steps = resumed.dataset[:]["collection_step"].tolist()

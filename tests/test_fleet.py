@@ -23,15 +23,13 @@ from torchrl_devdagger.dagger import (
     UncertaintyGate,
     WarmupGate,
 )
-from torchrl_devdagger.dagger.trainer import collection_batch
+from torchrl_devdagger.config import RecipeConfig, collection_batch
 from torchrl_devdagger.envs import make_cartpole_env
 from torchrl_devdagger.experts import PIDExpert
-from torchrl_devdagger.factories import check_config, make_gate_from_config, training_env_seeds
+from torchrl_devdagger.factories import make_gate, training_env_seeds
 from torchrl_devdagger.modules import FeatureScaling, GPPolicy
-from torchrl_devdagger.recipe import run_recipe
-from torchrl_devdagger.tables import CONF, _compose
 
-from test_experts import _reference_pid_labels
+from builders import cartpole_gp, compose, make_trainer, reference_pid_labels, run_recipe
 
 
 def _step(std, prior=None):
@@ -126,20 +124,20 @@ def test_gates_without_a_std_are_refused():
     with pytest.raises(TypeError, match="WarmupGate"):
         FleetGate(WarmupGate(UncertaintyGate(0.7), 5), 1)
     with pytest.raises(ValueError, match=r"gate\.fleet_budget"):
-        make_gate_from_config({"name": "beta_mixture", "gamma": 0.99, "fleet_budget": 1}, seed=0)
+        make_gate({"name": "beta_mixture", "gamma": 0.99, "fleet_budget": 1}, seed=0)
 
 
 def test_gate_config_wraps_warmup_outside_the_fleet():
-    gate = make_gate_from_config({"name": "uncertainty", "alpha": 0.7, "warmup_steps": 5, "fleet_budget": 2}, seed=0)
+    gate = make_gate({"name": "uncertainty", "alpha": 0.7, "warmup_steps": 5, "fleet_budget": 2}, seed=0)
     assert isinstance(gate, WarmupGate) and isinstance(gate.gate, FleetGate) and gate.gate.budget == 2
-    plain = make_gate_from_config({"name": "uncertainty", "alpha": 0.7, "fleet_budget": None}, seed=0)
+    plain = make_gate({"name": "uncertainty", "alpha": 0.7, "fleet_budget": None}, seed=0)
     assert isinstance(plain, UncertaintyGate)
 
 
 # ------------------------------------------------------------------ config checks
 def _cfg(*overrides):
-    return _compose("devdagger", ["protocol=paper", "diagnostics.episodes=0", "logger=none", "progress=false",
-                                  "protocol.eval_episodes=2", *overrides], CONF)
+    return compose("devdagger", ["protocol=paper", "diagnostics.episodes=0", "logger=none", "progress=false",
+                                 "protocol.eval_episodes=2", *overrides])
 
 
 @pytest.mark.parametrize("overrides,field", [
@@ -151,7 +149,7 @@ def _cfg(*overrides):
 ])
 def test_fleet_config_errors(overrides, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):
-        check_config(_cfg(*overrides))
+        RecipeConfig.from_dict(_cfg(*overrides))
 
 
 def test_collection_batch_is_whole_collection_steps():
@@ -175,17 +173,13 @@ def test_pid_labels_are_right_per_env_of_a_fleet():
         queried = data[i]["next", "expert_queried"].squeeze(-1).numpy()
         assert starts.sum() >= 2 and queried.sum() > 5
         labels = data[i]["next", "expert_action"].squeeze(-1).numpy()
-        np.testing.assert_allclose(labels[queried], _reference_pid_labels(thetas, starts)[queried], rtol=1e-5, atol=1e-7)
-
-
-def _gp():
-    return GPPolicy(2, 1, feature=FeatureScaling([2, 3], [100.0, 10.0]), obs_shape=(4,), action_mapping="discrete")
+        np.testing.assert_allclose(labels[queried], reference_pid_labels(thetas, starts)[queried], rtol=1e-5, atol=1e-7)
 
 
 def _train(env, frames=90):
     torch.manual_seed(0)
     env.append_transform(ExpertQueryTransform(PIDExpert(), WarmupGate(UncertaintyGate(0.7, std="latent", prior="total"), 10)))
-    trainer = DAggerTrainer(env, GPLearner(_gp()), LabelledReplayBuffer(200), total_frames=frames, refit_every=30, progress=False)
+    trainer = make_trainer(env, GPLearner(cartpole_gp()), LabelledReplayBuffer(200), total_frames=frames, refit_every=30)
     return trainer, trainer.train()
 
 

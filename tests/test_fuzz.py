@@ -16,7 +16,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from tensordict import TensorDict
 
+from builders import compose
 from torchrl_devdagger import factories as F
+from torchrl_devdagger.config import EvaluationConfig, ProtocolConfig, RecipeConfig
 from torchrl_devdagger.modules import GPPolicy
 
 SETTINGS = dict(deadline=None, derandomize=True, database=None, suppress_health_check=list(HealthCheck))
@@ -221,14 +223,7 @@ EXCLUDED: set[tuple[str, str]] = set()
 
 
 def _compose(overrides):
-    from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf
-
-    from torchrl_devdagger.tables import CONF
-
-    with initialize_config_dir(config_dir=str(CONF), version_base=None, job_name="fuzz"):
-        cfg = compose(config_name="devdagger", overrides=["logger=none", "progress=false", *overrides])
-    return OmegaConf.to_container(cfg, resolve=True)
+    return compose("devdagger", ["logger=none", "progress=false", *overrides])
 
 
 @pytest.fixture(scope="module")
@@ -259,13 +254,10 @@ BAD_VALUES = st.one_of(
 
 def _build(cfg):
     """The config checks and every factory a run calls before collecting (no env is built)."""
-    F.check_config(cfg)
-    F.evaluation_options(cfg.get("evaluation"))
-    protocol = F.make_protocol(cfg["protocol"])
-    total_frames, refit_every = F.collection_budget(cfg, protocol)
-    F.make_gate_from_config(cfg["gate"], seed=0)
-    learner = F.make_learner(cfg["novice"], env_cfg=cfg["env"], encoder_cfg=cfg.get("encoder"))
-    F.make_dataset(cfg["dataset"], total_frames=total_frames, learner=learner, labels_between_refits=refit_every)
+    run = RecipeConfig.from_dict(cfg)
+    F.make_gate(run.gate, seed=0)
+    learner = F.make_learner(run.novice, env=run.env, encoder=run.encoder)
+    F.make_dataset(run.dataset, total_frames=run.total_frames, learner=learner, labels_between_refits=run.refit_every)
 
 
 @settings(max_examples=800, **SETTINGS)
@@ -288,13 +280,13 @@ def test_config_fields_pass_or_fail_naming_the_field(bases, data):
 @pytest.mark.parametrize("value", ["abc", 5, [1, 2]])
 def test_config_groups_of_the_wrong_type_are_refused_by_name(value):
     calls = {
-        "protocol": lambda v: F.make_protocol(v),
-        "gate": lambda v: F.make_gate_from_config(v, seed=0),
+        "protocol": lambda v: ProtocolConfig.from_dict(v),
+        "gate": lambda v: F.make_gate(v, seed=0),
         "novice": lambda v: F.make_learner(v),
         "dataset": lambda v: F.make_dataset(v, total_frames=100),
-        "evaluation": lambda v: F.evaluation_options(v),
-        "encoder": lambda v: F.make_learner({"pixels": {"capacity": 10}}, env_cfg={"from_pixels": True, "frame_size": 16},
-                                            encoder_cfg=v),
+        "evaluation": lambda v: EvaluationConfig.from_dict(v),
+        "encoder": lambda v: F.make_learner({"pixels": {"capacity": 10}}, env={"from_pixels": True, "frame_size": 16},
+                                            encoder=v),
     }
     for group, call in calls.items():
         with pytest.raises(ValueError, match=rf"^{group}=.*the {group} group is a mapping"):
@@ -307,7 +299,7 @@ def test_recipe_config_groups_of_the_wrong_type_are_refused_by_name(bases, group
     cfg = copy.deepcopy(bases["pixels"])
     cfg[group] = value
     with pytest.raises(ValueError, match=rf"^{group}=.*the {group} group is a mapping"):
-        F.check_config(cfg)
+        RecipeConfig.from_dict(cfg)
 
 
 @pytest.mark.parametrize(
@@ -325,7 +317,7 @@ def test_recipe_config_values_a_bool_or_float_call_would_misread_are_refused(bas
     cfg = copy.deepcopy(bases["pixels"])
     cfg[group][key] = value
     with pytest.raises(ValueError, match=message):
-        F.check_config(cfg)
+        RecipeConfig.from_dict(cfg)
 
 
 def test_config_values_that_would_exhaust_memory_are_refused():
@@ -334,11 +326,11 @@ def test_config_values_that_would_exhaust_memory_are_refused():
     with pytest.raises(ValueError, match=r"novice.num_cells\[0\]=100000 is not allowed"):
         F.make_learner({"kind": "mlp", "num_cells": [100_000]})
     with pytest.raises(ValueError, match=r"encoder.blocks=10000000000 is not allowed.*\[1, 4\]"):
-        F.make_learner({}, env_cfg={"from_pixels": True, "frame_size": 16}, encoder_cfg={"blocks": 10**10})
+        F.make_learner({}, env={"from_pixels": True, "frame_size": 16}, encoder={"blocks": 10**10})
     with pytest.raises(ValueError, match=r"env.frames=1000000000000 is not allowed"):
-        F.make_learner({}, env_cfg={"from_pixels": True, "frames": 10**12})
+        F.make_learner({}, env={"from_pixels": True, "frames": 10**12})
     with pytest.raises(ValueError, match=r"GiB of GP buffers.*novice.pixels.capacity"):
-        F.make_learner({"pixels": {"capacity": 10**6}}, env_cfg={"from_pixels": True, "frame_size": 64})
+        F.make_learner({"pixels": {"capacity": 10**6}}, env={"from_pixels": True, "frame_size": 64})
     # a cap above the run's steps is lowered to them (the storage is allocated in full)
     assert F.make_dataset({"max_size": 10**30}, total_frames=500).max_size == 500
     with pytest.raises(ValueError, match=r"novice.mirror='false' is not allowed: it must be true or false"):

@@ -14,8 +14,10 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
-import torchrl_devdagger.modules.gp_model as gp_model_mod
-import torchrl_devdagger.modules.gp_policy as gp_policy_mod
+import torchrl_devdagger.modules.gp.fitting as gp_fitting_mod
+import torchrl_devdagger.modules.gp.model as gp_model_mod
+from torchrl_devdagger.modules.gp.standardization import rescale_hyperparameters
+from torchrl_devdagger.modules.gp.training_set import training_features
 from torchrl_devdagger.modules import (
     BatchIndependentExactGP,
     FeatureScaling,
@@ -53,7 +55,7 @@ def _fitted(n=40, d=2, m=1, mean="constant", capacity=None, **kwargs) -> tuple[G
 def _gpytorch_reference(policy: GPPolicy, x: torch.Tensor):
     """GPyTorch's exact posterior (fresh model, no caches) in output units at observations x."""
     X, Y = policy.get_data()
-    F = policy._train_features()
+    F = training_features(policy)
     Z = (F - policy.input_mean) / policy.input_std
     Yt = ((Y - policy.target_mean) / policy.target_std).T.contiguous()
     lik = gpytorch.likelihoods.GaussianLikelihood(
@@ -188,7 +190,7 @@ def test_warm_start_keeps_the_function_when_statistics_change(mean):
     old = [getattr(policy, k).clone() for k in names]
     new = [old[0] + 0.3, old[1] * 1.7, old[2] - 2.0, old[3] * 0.4]
     with torch.no_grad():
-        policy._rescale_hyperparameters(old, new)
+        rescale_hyperparameters(policy.gp, policy.options, old, new)
         for k, v in zip(names, new):
             getattr(policy, k).copy_(v)
     for a, b in zip(policy.predict(xt), before):
@@ -361,7 +363,7 @@ def test_shape_errors_are_explicit():
     bad_feature = GPPolicy(3, feature=nn.Linear(5, 4))
     with pytest.raises(ValueError, match="input_dim=3"):
         bad_feature.set_data(torch.zeros(4, 5), torch.zeros(4, 1))
-    with pytest.raises(NotImplementedError, match="train_feature"):
+    with pytest.raises(ValueError, match=r"unexpected argument.*'train_feature'.*fit_deep_kernel"):
         policy.fit(train_feature=True)
     with pytest.raises(ValueError, match="action_mapping"):
         GPPolicy(2, action_mapping="softmax")
@@ -431,8 +433,8 @@ def test_fit_not_psd_escalates_jitter(monkeypatch, fitted_with_new_data):
 def test_fit_nan_loss_restores_and_warns(monkeypatch, fitted_with_new_data):
     policy, xt, loc_before = fitted_with_new_data
     hyper, stats = _hyper(policy), _stats(policy)
-    real = gp_policy_mod.exact_marginal_log_likelihood
-    monkeypatch.setattr(gp_policy_mod, "exact_marginal_log_likelihood", lambda *a, **k: real(*a, **k) * float("nan"))
+    real = gp_fitting_mod.exact_marginal_log_likelihood
+    monkeypatch.setattr(gp_fitting_mod, "exact_marginal_log_likelihood", lambda *a, **k: real(*a, **k) * float("nan"))
     with pytest.warns(GPFitWarning, match="non-finite loss"):
         result = policy.fit()
     assert not result.success
@@ -889,7 +891,7 @@ def test_fit_subset_hyperparameters_close_to_full_fit_and_predictions_use_all_po
     torch.testing.assert_close(loc, ref_loc, atol=1e-6, rtol=1e-6)
     torch.testing.assert_close(scale, ref_scale, atol=1e-6, rtol=1e-6)
     torch.testing.assert_close(latent, ref_latent, atol=1e-6, rtol=1e-6)
-    assert sub._predictor.n == 1200
+    assert sub.predictor.n == 1200
     assert rows is not None and not torch.equal(rows, torch.arange(400))
     # ... and not the posterior of a subset: conditioning on 400 points predicts the training points worse
     small = GPPolicy(2, capacity=1200)

@@ -5,7 +5,7 @@ checkpoint (``checkpoint.pt``), into the dataset dump of a checkpoint (TorchRL's
 files: ``prefetch.pkl``, which ``ReplayBuffer.loads`` reads with ``pickle.load``; an
 ``other.pickle`` of tensordict's memory-mapped format, which ``load_memmap`` reads with
 ``pickle.load``; ``transform.t``), as ``novice.pt``; each is then loaded through the library's
-own paths (``load_checkpoint``, ``DAggerTrainer(..., resume=True)``, ``GPPolicy.load``, the
+own paths (``load_checkpoint``, ``RunCheckpoint``, ``DAggerTrainer(..., checkpoint=...)``, ``GPPolicy.load``, the
 recipe's ``resume=``). A control load of the same file with the unsafe loader shows each
 payload is live. Also: truncated or half-written checkpoints fall back to the previous one.
 """
@@ -22,22 +22,10 @@ import pytest
 import torch
 from torchrl.data import TensorDictReplayBuffer
 
-from torchrl_devdagger.dagger import (
-    AlwaysQuery,
-    CheckpointError,
-    DAggerTrainer,
-    ExpertQueryTransform,
-    GPLearner,
-    LabelledReplayBuffer,
-    MLPLearner,
-    load_checkpoint,
-)
+from builders import cartpole_gp, make_trainer, query_env, run_script
+from torchrl_devdagger.dagger import AlwaysQuery, CheckpointError, GPLearner, LabelledReplayBuffer, MLPLearner, load_checkpoint
 from torchrl_devdagger.dagger.checkpoint import UnsafeCheckpointError
-from torchrl_devdagger.envs import make_cartpole_env
-from torchrl_devdagger.experts import PIDExpert
 from torchrl_devdagger.modules import FeatureScaling, GPPolicy
-
-from test_recipes import _run
 
 FRAMES = 90  # checkpoints at 30, 60 and 90 frames: checkpoint/ and checkpoint.prev/ both exist
 
@@ -52,18 +40,10 @@ class Payload:
         return exec, (f"import pathlib; pathlib.Path({self.marker!r}).touch()",)
 
 
-def _gp():
-    return GPPolicy(2, 1, feature=FeatureScaling([2, 3], [100.0, 10.0]), obs_shape=(4,), action_mapping="discrete")
-
-
 def _trainer(run_dir, *, learner=None, resume=False):
     torch.manual_seed(0)
-    env = make_cartpole_env(max_steps=100, seed=0)
-    env.append_transform(ExpertQueryTransform(PIDExpert(), AlwaysQuery()))
-    return DAggerTrainer(
-        env, learner or GPLearner(_gp()), LabelledReplayBuffer(FRAMES), total_frames=FRAMES,
-        refit_every=30, progress=False, run_dir=run_dir, resume=resume,
-    )
+    return make_trainer(query_env(AlwaysQuery()), learner or GPLearner(cartpole_gp()), LabelledReplayBuffer(FRAMES),
+                        total_frames=FRAMES, refit_every=30, run_dir=run_dir, resume=resume)
 
 
 @pytest.fixture(scope="module")
@@ -227,7 +207,7 @@ def test_the_genuine_dump_passes_the_guard(run):
 @pytest.mark.parametrize("how", ["torch.save", "raw pickle"])
 def test_a_hostile_novice_file_is_not_run(tmp_path, marker, how):
     path = tmp_path / "novice.pt"
-    _gp().save(path)
+    cartpole_gp().save(path)
     if how == "torch.save":
         payload = torch.load(path, weights_only=True)
         payload["config"] = Payload(marker)
@@ -285,7 +265,7 @@ def test_a_resume_that_falls_back_uses_the_previous_checkpoint_whole(run, finish
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         resumed = _trainer(run, resume=True)
-    assert resumed._resume_state["result"]["frames"] == FRAMES - 30
+    assert resumed.checkpoint.frames == FRAMES - 30
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)  # "The resumed dataset has N rows for M expert labels"
         resumed.train()
@@ -299,12 +279,12 @@ def test_a_resume_that_falls_back_uses_the_previous_checkpoint_whole(run, finish
 def test_the_recipe_refuses_to_resume_a_hostile_run_folder(tmp_path, marker):
     overrides = ["collector.total_frames=60", "diagnostics.episodes=0", "evaluation.baselines=false"]
     run_dir = tmp_path / "run"
-    first = _run("devdagger", run_dir, *overrides)
+    first = run_script("devdagger", run_dir, *overrides)
     assert first.returncode == 0, first.stderr[-3000:]
     (run_dir / "results.json").unlink()
 
     _spoil_dump(run_dir / "checkpoint" / "dataset", marker, "prefetch.pkl")
-    resumed = _run("devdagger", tmp_path / "unused", *overrides, f"resume={run_dir}")
+    resumed = run_script("devdagger", tmp_path / "unused", *overrides, f"resume={run_dir}")
     assert resumed.returncode != 0 and not marker.exists()
     assert "UnsafeCheckpointError" in resumed.stderr and f"{run_dir}/checkpoint/dataset/prefetch.pkl" in resumed.stderr
     assert not (run_dir / "results.json").exists()
@@ -312,6 +292,6 @@ def test_the_recipe_refuses_to_resume_a_hostile_run_folder(tmp_path, marker):
     shutil.copy(run_dir / "checkpoint.prev" / "dataset" / "prefetch.pkl", run_dir / "checkpoint" / "dataset" / "prefetch.pkl")
     for folder in ("checkpoint", "checkpoint.prev"):
         _hostile_checkpoint(run_dir / folder / "checkpoint.pt", marker, "torch.save")
-    resumed = _run("devdagger", tmp_path / "unused", *overrides, f"resume={run_dir}")
+    resumed = run_script("devdagger", tmp_path / "unused", *overrides, f"resume={run_dir}")
     assert resumed.returncode != 0 and not marker.exists()
     assert "CheckpointError" in resumed.stderr and f"{run_dir}/checkpoint/checkpoint.pt" in resumed.stderr

@@ -24,21 +24,11 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_devdagger.dagger import (
-    CheckpointError,
-    DAggerTrainer,
-    ExpertQueryTransform,
-    GPLearner,
-    LabelledReplayBuffer,
-    UncertaintyGate,
-    load_checkpoint,
-)
+from builders import REPO, SCRIPT_TINY, cartpole_gp, make_trainer, query_env, run_script, run_until
+from torchrl_devdagger.dagger import CheckpointError, DAggerTrainer, GPLearner, LabelledReplayBuffer, load_checkpoint
 from torchrl_devdagger.dagger import checkpoint as checkpoint_module
 from torchrl_devdagger.envs import RandomActionTransform, make_cartpole_env
-from torchrl_devdagger.experts import PIDExpert
-from torchrl_devdagger.modules import FeatureScaling, GPPolicy
-
-from test_recipes import ROOT, TINY, _run
+from torchrl_devdagger.modules import GPPolicy
 
 # A run that labels throughout (the quantile gate asks for the top 5 % of the stds) with
 # random-action noise, so that every part of the state (novice, gate history, dataset, the env's
@@ -103,10 +93,10 @@ runpy.run_path(recipe, run_name="__main__")
 
 
 def _killed_run(run_dir: Path, at_frames: int, phase: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-c", LAUNCHER, str(ROOT / "recipes/devdagger/devdagger.py"), *TINY, *OVERRIDES,
+    cmd = [sys.executable, "-c", LAUNCHER, str(REPO / "recipes/devdagger/devdagger.py"), *SCRIPT_TINY, *OVERRIDES,
            f"hydra.run.dir={run_dir}"]
     env = {**os.environ, "SDL_VIDEODRIVER": "dummy", "KILL_AT_FRAMES": str(at_frames), "KILL_PHASE": phase}
-    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env)
+    return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout, env=env)
 
 
 def _frames_in(folder: Path) -> int:
@@ -160,7 +150,7 @@ def assert_same_run(reference: Path, run: Path) -> None:
 def reference(tmp_path_factory):
     """One uninterrupted run and the frames of its checkpoints (after each batch with labels, and the last)."""
     run_dir = tmp_path_factory.mktemp("kill_resume") / "reference"
-    proc = _run("devdagger", run_dir, *OVERRIDES)
+    proc = run_script("devdagger", run_dir, *OVERRIDES)
     assert proc.returncode == 0, proc.stderr[-3000:]
     train = json.loads((run_dir / "results.json").read_text())["train"]
     batch = train["frames"] // len(train["labels_per_batch"])
@@ -201,36 +191,21 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, reference, kill):
         assert not (run_dir / "checkpoint.tmp" / "COMPLETE").exists()
         assert _frames_in(run_dir / "checkpoint") == saved[index - 1]
 
-    resumed = _run("devdagger", tmp_path / "unused", *OVERRIDES, f"resume={run_dir}")
+    resumed = run_script("devdagger", tmp_path / "unused", *OVERRIDES, f"resume={run_dir}")
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert_same_run(reference_dir, run_dir)
 
 
 # ------------------------------------------------------------------ in process
-def _gp():
-    return GPPolicy(2, 1, feature=FeatureScaling([2, 3], [100.0, 10.0]), obs_shape=(4,), action_mapping="discrete")
-
-
 def _trainer(run_dir=None, *, frames=420, random_action_prob=0.0, resume=False, refit_every=30):
     torch.manual_seed(0)
-    env = make_cartpole_env(max_steps=100, seed=0, random_action_prob=random_action_prob)
-    env.append_transform(ExpertQueryTransform(PIDExpert(), UncertaintyGate(0.7)))
-    return DAggerTrainer(
-        env, GPLearner(_gp()), LabelledReplayBuffer(1000), total_frames=frames,
-        refit_every=refit_every, progress=False, run_dir=run_dir, resume=resume,
-    )
+    return make_trainer(query_env(random_action_prob=random_action_prob), GPLearner(cartpole_gp()), LabelledReplayBuffer(1000),
+                        total_frames=frames, refit_every=refit_every, run_dir=run_dir, resume=resume)
 
 
 def _interrupted(run_dir, stop_at, **kwargs) -> DAggerTrainer:
     """A run that stops after ``stop_at`` frames, checkpointed as train() does."""
-    partial = _trainer(run_dir, **kwargs)
-    collector = partial._make_collector(partial.total_frames)
-    for data in collector:
-        if partial._process_batch(data):
-            partial.save(collector)
-        if partial.result.frames >= stop_at:
-            break
-    collector.shutdown()
+    partial = run_until(_trainer(run_dir, **kwargs), stop_at)
     assert 0 < partial.result.frames < partial.total_frames
     return partial
 
@@ -316,7 +291,7 @@ def test_a_save_killed_between_its_renames_is_finished_on_resume(tmp_path, monke
 
     with pytest.warns(UserWarning, match="interrupted the last checkpoint write"):
         resumed = _trainer(tmp_path / "b", frames=300, resume=True)
-    assert resumed._resume_state["result"]["frames"] == saved[1]
+    assert resumed.checkpoint.frames == saved[1]
     resumed.train()
     _assert_same_training(reference, resumed)
 

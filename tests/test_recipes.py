@@ -2,26 +2,13 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 from tensordict import TensorDict
 
+from builders import run_recipe, run_script
 from torchrl_devdagger.modules import GPPolicy
-from torchrl_devdagger.recipe import run_recipe
-
-ROOT = Path(__file__).resolve().parents[1]
-TINY = ["protocol=paper", "protocol.eval_episodes=2", "progress=false", "logger=csv"]
-
-
-def _run(recipe: str, run_dir: Path, *overrides: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, str(ROOT / "recipes" / recipe / f"{recipe}.py"), *TINY, f"hydra.run.dir={run_dir}", *overrides]
-    env = {**os.environ, "SDL_VIDEODRIVER": "dummy"}
-    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env)
 
 
 def _config(**changes):
@@ -89,7 +76,7 @@ def test_run_recipe_in_process_writes_results(tmp_path):
     ("bc", ["protocol.bc_demo_steps=60", "novice=mlp", "novice.epochs=50"]),
 ])
 def test_recipe_end_to_end(tmp_path, recipe, extra):
-    proc = _run(recipe, tmp_path, *extra)
+    proc = run_script(recipe, tmp_path, *extra)
     assert proc.returncode == 0, proc.stderr[-3000:]
     results = json.loads((tmp_path / "results.json").read_text())
     assert {"expert_labels", "novice", "expert", "random"} <= set(results)

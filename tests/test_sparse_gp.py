@@ -6,11 +6,11 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_devdagger.factories import _gp_options
+from torchrl_devdagger.config import GPNoviceConfig
 from torchrl_devdagger.modules import GPPolicy
-from torchrl_devdagger.modules._exact_predictor import ExactGPPredictor
-from torchrl_devdagger.modules._sparse_predictor import SparseGPPredictor, kmeanspp_indices
-from torchrl_devdagger.modules.gp_model import BatchIndependentExactGP, make_likelihood, sgpr_collapsed_bound
+from torchrl_devdagger.modules.gp import ExactGPPredictor, SparseGPPredictor
+from torchrl_devdagger.modules.gp.sparse_predictor import kmeanspp_indices
+from torchrl_devdagger.modules.gp.model import BatchIndependentExactGP, make_likelihood, sgpr_collapsed_bound
 
 F64 = torch.float64
 
@@ -43,7 +43,7 @@ def test_exact_gp_at_5000_points_fits_and_predicts():
     assert result.success, result.message
     xt = torch.rand(64, 2) * 4 - 2
     loc, scale, latent = policy.predict(xt)
-    assert isinstance(policy._predictor, ExactGPPredictor) and policy._predictor.n == 5000
+    assert isinstance(policy.predictor, ExactGPPredictor) and policy.predictor.n == 5000
     assert not policy.sparse
     for t in (loc, scale, latent):
         assert torch.isfinite(t).all()
@@ -67,7 +67,7 @@ def test_sparse_mean_and_std_close_to_exact_and_grow_away_from_data():
     far = torch.tensor([[-6.0], [6.0]], dtype=F64)
     le, se, fe = exact.predict(dense)
     ls, ss, fs = sparse.predict(dense)
-    assert isinstance(sparse._predictor, SparseGPPredictor)
+    assert isinstance(sparse.predictor, SparseGPPredictor)
     label_scale = float(Y.std())
     assert (le - ls).abs().max() < 0.02 * label_scale
     assert ((ss - se).abs() / se).max() < 0.15
@@ -128,11 +128,11 @@ def test_switch_happens_exactly_past_max_exact_points_and_extend_appends():
     result = policy.fit(iterations=10)
     assert "sparse" not in result.message and not policy.sparse
     policy.predict(X[:3])
-    assert isinstance(policy._predictor, ExactGPPredictor) and int(policy.num_inducing) == 0
+    assert isinstance(policy.predictor, ExactGPPredictor) and int(policy.num_inducing) == 0
     policy.extend(X[50:51], Y[50:51])  # 51 points: sparse, inducing inputs chosen at the cache build
     assert policy.sparse
     policy.predict(X[:3])
-    assert isinstance(policy._predictor, SparseGPPredictor) and policy._predictor.n == 51
+    assert isinstance(policy.predictor, SparseGPPredictor) and policy.predictor.n == 51
     assert int(policy.num_inducing) == 20
     result = policy.fit(iterations=10)
     assert result.success and "sparse GP" in result.message
@@ -141,7 +141,7 @@ def test_switch_happens_exactly_past_max_exact_points_and_extend_appends():
     appends = policy.cache_appends
     policy.extend(X[51:80], Y[51:80])  # above the switch: O(k M^2 + M^3) update of the sparse cache
     inc = policy.predict(xt)
-    assert policy.cache_appends == appends + 1 and policy._predictor.n == 80
+    assert policy.cache_appends == appends + 1 and policy.predictor.n == 80
     policy.invalidate_cache()
     full = policy.predict(xt)
     for a, b in zip(inc, full):
@@ -149,7 +149,7 @@ def test_switch_happens_exactly_past_max_exact_points_and_extend_appends():
     # back below the switch: exact again
     policy.set_data(X[:40], Y[:40])
     policy.predict(xt)
-    assert isinstance(policy._predictor, ExactGPPredictor) and not policy.sparse
+    assert isinstance(policy.predictor, ExactGPPredictor) and not policy.sparse
 
 
 def test_below_the_switch_bit_identical_to_no_switch():
@@ -212,14 +212,14 @@ def test_bad_sparse_arguments_raise_naming_the_field(kwargs, field):
 
 
 def test_factory_options_pass_through_and_are_checked():
-    opts = _gp_options({"max_exact_points": 3000, "inducing_points": 256})
-    assert opts["max_exact_points"] == 3000 and opts["inducing_points"] == 256
-    opts = _gp_options({})
-    assert opts["max_exact_points"] is None and opts["inducing_points"] == 512
+    opts = GPNoviceConfig.from_dict({"max_exact_points": 3000, "inducing_points": 256}).gp_options()
+    assert opts.max_exact_points == 3000 and opts.inducing_points == 256
+    opts = GPNoviceConfig.from_dict({}).gp_options()
+    assert opts.max_exact_points is None and opts.inducing_points == 512
     with pytest.raises(ValueError, match="novice.max_exact_points"):
-        _gp_options({"max_exact_points": 0})
+        GPNoviceConfig.from_dict({"max_exact_points": 0})
     with pytest.raises(ValueError, match="novice.inducing_points"):
-        _gp_options({"inducing_points": "many"})
+        GPNoviceConfig.from_dict({"inducing_points": "many"})
 
 
 def test_sgpr_bound_equals_gpytorch_inducing_point_kernel():

@@ -13,10 +13,10 @@ import torch
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
+from builders import CONF, compose, run_recipe
+from jobs import Job, gated_query_rate, run_jobs
+from torchrl_devdagger.config import EvaluationConfig
 from torchrl_devdagger.evaluation.curve import curve_frames
-from torchrl_devdagger.factories import evaluation_options
-from torchrl_devdagger.jobs import Job, gated_query_rate, run_jobs
-from torchrl_devdagger.tables import CONF, _compose
 
 ROOT = Path(__file__).resolve().parent.parent
 TABLE1 = ROOT / "recipes" / "table1"
@@ -41,23 +41,20 @@ def test_curve_frames_round_up_to_batch_ends_and_drop_the_final_point():
 
 
 def test_evaluation_options_are_checked():
-    assert evaluation_options(None) == {"baselines": True, "curve_points": [], "curve_episodes": 5}
+    assert EvaluationConfig.from_dict(None).to_dict() == {"baselines": True, "curve_points": [], "curve_episodes": 5}
     with pytest.raises(ValueError, match="evaluation.curve_points"):
-        evaluation_options({"curve_points": [1.5]})
+        EvaluationConfig.from_dict({"curve_points": [1.5]})
     with pytest.raises(ValueError, match="evaluation.baselines"):
-        evaluation_options({"baselines": "yes"})
+        EvaluationConfig.from_dict({"baselines": "yes"})
     with pytest.raises(ValueError, match="curve_epsiodes"):
-        evaluation_options({"curve_epsiodes": 3})
+        EvaluationConfig.from_dict({"curve_epsiodes": 3})
 
 
 def test_learning_curve_does_not_change_the_run(tmp_path):
     """Evaluating during training (own envs, forked RNG) leaves labels, episodes and the final novice as they were."""
-    from torchrl_devdagger.recipe import run_recipe
-
     def run(name, extra):
-        cfg = _compose("devdagger", [*TINY, "gate=random", "gate.rate=0.3", "collector.random_action_prob=0.2",
-                                     "collector.refit_every=10",
-                                     "progress=false", "logger=none", *extra], CONF)
+        cfg = compose("devdagger", [*TINY, "gate=random", "gate.rate=0.3", "collector.random_action_prob=0.2",
+                                    "collector.refit_every=10", "progress=false", "logger=none", *extra])
         return run_recipe(cfg, tmp_path / name)
 
     plain = run("plain", [])

@@ -9,36 +9,43 @@ import torch
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 from torchrl_devdagger.dagger import GPLearner, flip_width
-from torchrl_devdagger.factories import collection_budget, env_options, make_dataset, make_protocol, novice_input_key
+from builders import compose, run_recipe
+from torchrl_devdagger.config import EnvConfig, RecipeConfig
+from torchrl_devdagger.factories import make_dataset
 
 
 PAPER = {"name": "paper", "max_steps": 100, "eval_random_action_prob": 0.2, "eval_episodes": 10,
          "train_frames": 1000, "bc_demo_steps": 200, "visual_bc_demo_steps": 1000}
 
 
-def test_env_options_reads_the_pixel_fields_and_refuses_unknown_ones():
-    assert env_options({"name": "CartPole-v1"}) == {"from_pixels": False}
-    opts = env_options({"from_pixels": True, "frame_size": 32, "frames": 3, "crop": [140, 0, 200, 600]})
-    assert opts == {"from_pixels": True, "frame_size": 32, "frames": 3, "crop": (140, 0, 200, 600)}
-    assert novice_input_key({"from_pixels": True}) == "pixels"
-    assert novice_input_key(None) == "observation"
-    assert env_options({"from_pixels": True, "renderer": "fast"})["renderer"] == "fast"
+def test_env_config_reads_the_pixel_fields_and_refuses_unknown_ones():
+    assert EnvConfig.from_dict({"name": "CartPole-v1"}).env_kwargs() == {"from_pixels": False, "continuous": False,
+                                                                         "on_nonfinite": "raise"}
+    opts = EnvConfig.from_dict({"from_pixels": True, "frame_size": 32, "frames": 3, "crop": [140, 0, 200, 600]}).env_kwargs()
+    assert opts == {"from_pixels": True, "continuous": False, "frame_size": 32, "frames": 3, "crop": (140, 0, 200, 600),
+                    "renderer": "gymnasium", "on_nonfinite": "raise"}
+    assert EnvConfig.from_dict({"from_pixels": True}).input_key == "pixels"
+    assert EnvConfig.from_dict(None).input_key == "observation"
+    assert EnvConfig.from_dict({"from_pixels": True, "renderer": "fast"}).env_kwargs()["renderer"] == "fast"
     with pytest.raises(ValueError, match="env.renderer"):
-        env_options({"from_pixels": True, "renderer": "pygame"})
+        EnvConfig.from_dict({"from_pixels": True, "renderer": "pygame"})
     with pytest.raises(ValueError, match="frame_sise"):
-        env_options({"frame_sise": 64})
+        EnvConfig.from_dict({"frame_sise": 64})
     with pytest.raises(ValueError, match="env.frame_size"):
-        env_options({"from_pixels": True, "frame_size": 4})
+        EnvConfig.from_dict({"from_pixels": True, "frame_size": 4})
 
 
 def test_bc_demo_budget_depends_on_the_observation():
-    protocol = make_protocol(PAPER)
-    bc = {"collector": {"total_frames": "bc_demo", "refit_every": "bc_demo"}}
-    assert collection_budget(bc, protocol) == (200, 200)
-    assert collection_budget({**bc, "env": {"from_pixels": True}}, protocol) == (1000, 1000)
-    assert collection_budget({"collector": {"total_frames": None}}, protocol) == (1000, 30)
+    def budget(**groups):
+        run = RecipeConfig.from_dict({"protocol": PAPER, **groups})
+        return run.total_frames, run.refit_every
+
+    bc = {"total_frames": "bc_demo", "refit_every": "bc_demo"}
+    assert budget(collector=bc) == (200, 200)
+    assert budget(collector=bc, env={"from_pixels": True}) == (1000, 1000)
+    assert budget(collector={"total_frames": None}) == (1000, 30)
     with pytest.raises(ValueError, match="collector.total_frames"):
-        collection_budget({"collector": {"total_frames": "demo"}}, protocol)
+        budget(collector={"total_frames": "demo"})
 
 
 def test_visual_dataset_keeps_the_state_beside_the_frames_and_is_sized_to_the_run():
@@ -85,10 +92,14 @@ class _FakeGP(torch.nn.Module):
         return {"success": True}
 
 
+def _fake_deep_kernel_fit(gp, **options):
+    return gp.fit(train_feature=True, **options)
+
+
 def test_encoder_fit_schedule_and_mirrored_auxiliary_targets():
     gp = _FakeGP()
     learner = GPLearner(gp, mirror=True, mirror_inputs=flip_width, train_feature="growth", feature_growth=2.0,
-                        aux_key="observation", feature_fit_options={"state_weight": 1.0})
+                        aux_key="observation", feature_fit_options={"state_weight": 1.0}, feature_fit=_fake_deep_kernel_fit)
     from tensordict import TensorDict
 
     def refit(n):
@@ -107,7 +118,7 @@ def test_encoder_fit_schedule_and_mirrored_auxiliary_targets():
     refit(20)
     assert gp.calls[-1][0] is True
     state = learner.state_dict()
-    fresh = GPLearner(_FakeGP(), train_feature="growth", feature_growth=2.0)
+    fresh = GPLearner(_FakeGP(), train_feature="growth", feature_growth=2.0, feature_fit=_fake_deep_kernel_fit)
     fresh.module.load_state_dict = lambda s: None
     fresh.load_state_dict(state)
     assert fresh._feature_fit_size == 20
@@ -119,23 +130,16 @@ def test_encoder_fit_schedule_and_mirrored_auxiliary_targets():
 
 def test_visual_devdagger_recipe_end_to_end(tmp_path):
     """A tiny visual DevDAgger run through the recipe: pixels in, encoder trained, calibration out."""
-    from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf
-
     from torchrl_devdagger.modules import GPPolicy
     from torchrl_devdagger.modules.encoders import make_encoder
-    from torchrl_devdagger.recipe import run_recipe
-    from torchrl_devdagger.tables import CONF
 
     overrides = [
         "protocol=paper", "env.from_pixels=true", "collector.total_frames=40", "collector.refit_every=20",
         "encoder.max_iterations=4", "protocol.eval_episodes=1", "diagnostics.episodes=1", "diagnostics.figures=true",
         "progress=false", "logger=none", "gate.warmup_steps=10",
     ]
-    with initialize_config_dir(config_dir=str(CONF), version_base=None, job_name="test"):
-        cfg = OmegaConf.to_container(compose(config_name="devdagger", overrides=overrides), resolve=True)
     torch.manual_seed(0)
-    results = run_recipe(cfg, tmp_path)
+    results = run_recipe(compose("devdagger", overrides), tmp_path)
     assert results["train"]["frames"] == 40
     # warm-up steps the gate would have queried anyway are not counted as forced
     assert 0 < results["forced_labels"] <= 10 and 10 <= results["expert_labels"] <= 40
@@ -155,25 +159,17 @@ def test_visual_devdagger_recipe_end_to_end(tmp_path):
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_visual_recipe_runs_its_novice_on_cuda(tmp_path):
-    from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf
-
-    from torchrl_devdagger.recipe import run_recipe
-    from torchrl_devdagger.tables import CONF
-
     overrides = ["protocol=paper", "env.from_pixels=true", "device=cuda", "collector.total_frames=40",
                  "collector.refit_every=20", "encoder.max_iterations=4", "protocol.eval_episodes=1",
                  "diagnostics.episodes=1", "progress=false", "logger=none", "gate.warmup_steps=10"]
-    with initialize_config_dir(config_dir=str(CONF), version_base=None, job_name="test"):
-        cfg = OmegaConf.to_container(compose(config_name="devdagger", overrides=overrides), resolve=True)
-    results = run_recipe(cfg, tmp_path)
+    results = run_recipe(compose("devdagger", overrides), tmp_path)
     assert results["train"]["frames"] == 40 and results["expert_labels"] >= 10
 
 
 def test_tables_reuse_finished_runs_and_summarize_them(tmp_path):
     import json
 
-    from torchrl_devdagger.tables import Row, format_table_markdown, run_table
+    from tables import Row, format_table_markdown, run_table
 
     rows = {"dev": Row("DevDAgger", "devdagger", ("env.from_pixels=true",)),
             "rand": Row("random gate", "devdagger", ("gate=random",), copy_query_rate=True)}
@@ -202,10 +198,8 @@ def test_tables_reuse_finished_runs_and_summarize_them(tmp_path):
 
 
 def test_visual_config_errors_name_the_field():
-    from torchrl_devdagger.factories import check_config
-
     cfg = {"protocol": PAPER, "env": {"from_pixels": True}, "encoder": {"feature_lrr": 1e-3}}
     with pytest.raises(ValueError, match="feature_lrr"):
-        check_config(cfg)
+        RecipeConfig.from_dict(cfg)
     with pytest.raises(ValueError, match="encoder.train_feature"):
-        check_config({**cfg, "encoder": {"train_feature": "often"}})
+        RecipeConfig.from_dict({**cfg, "encoder": {"train_feature": "often"}})

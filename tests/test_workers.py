@@ -8,17 +8,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_devdagger.dagger import DAggerTrainer, LabelledReplayBuffer
-from torchrl_devdagger.factories import (
-    check_config,
-    make_learner,
-    make_protocol,
-    make_training_env_fns,
-    training_env_seeds,
-    workers_options,
-)
-from torchrl_devdagger.recipe import run_recipe
-from torchrl_devdagger.tables import CONF, _compose
+from builders import compose, run_recipe
+from torchrl_devdagger.config import CollectorConfig, RecipeConfig, collection_batch
+from torchrl_devdagger.dagger import DAggerTrainer, LabelledReplayBuffer, make_collector
+from torchrl_devdagger.factories import make_learner, make_training_env_fns, training_env_seeds
 
 PROTOCOL = {"name": "paper", "max_steps": 100, "eval_random_action_prob": 0.2, "eval_episodes": 2,
             "train_frames": 120, "bc_demo_steps": 30}
@@ -34,38 +27,39 @@ class RecordingTrainer(DAggerTrainer):
 
     checks: list
 
-    def _process_batch(self, data):
-        per_worker = data.reshape(self.num_workers, -1)
+    def store(self, data):
+        workers = self.num_envs
+        per_worker = data.reshape(workers, -1)
         with torch.no_grad():
             expected = self.learner.policy(per_worker.select("observation").clone())
         self.checks.append({
             "num_data": int(self.learner.module.num_data),
             "fits": int(self.learner.module.num_fits),
-            "loc_error": (expected["loc"] - per_worker["loc"]).abs().reshape(self.num_workers, -1).amax(-1).tolist(),
-            "scale_error": (expected["scale"] - per_worker["scale"]).abs().reshape(self.num_workers, -1).amax(-1).tolist(),
-            "scale": per_worker["scale"].reshape(self.num_workers, -1).mean(-1).tolist(),
+            "loc_error": (expected["loc"] - per_worker["loc"]).abs().reshape(workers, -1).amax(-1).tolist(),
+            "scale_error": (expected["scale"] - per_worker["scale"]).abs().reshape(workers, -1).amax(-1).tolist(),
+            "scale": per_worker["scale"].reshape(workers, -1).mean(-1).tolist(),
         })
-        return super()._process_batch(data)
+        return super().store(data)
 
 
 def _trainer(backend: str, workers: int = 2, frames: int = 130):
     # batches of 10 env steps (5 per worker), refits every 30: labels reach the workers by
     # conditioning at the end of a batch, and by refits
     torch.manual_seed(0)
-    protocol = make_protocol(PROTOCOL)
-    env_fns = make_training_env_fns({"name": "CartPole-v1"}, protocol, {"name": "pid"}, GATE, seed=0, num_workers=workers)
-    learner = make_learner({"kind": "gp", "features": "paper", "mean": "constant"}, env_cfg={"name": "CartPole-v1"},
-                           encoder_cfg=None, device="cpu", seed=0)
+    cfg = RecipeConfig.from_dict({"protocol": PROTOCOL, "gate": GATE, "novice": {"kind": "gp", "features": "paper", "mean": "constant"},
+                                  "collector": {"num_workers": workers, "backend": backend, "total_frames": frames}})
+    learner = make_learner(cfg.novice, env=cfg.env, device="cpu", seed=0)
     dataset = LabelledReplayBuffer(max_size=frames, input_keys=["observation"])
-    trainer = RecordingTrainer(env_fns, learner, dataset, total_frames=frames, refit_every=30, progress=False,
-                               backend=backend, ray_init_config={"num_cpus": workers, "include_dashboard": False})
+    collector = make_collector(make_training_env_fns(cfg), learner.policy, frames_per_batch=collection_batch(frames, 30, workers),
+                               total_frames=frames, backend=backend, ray_init_config={"num_cpus": workers, "include_dashboard": False})
+    trainer = RecordingTrainer(collector, learner, dataset, total_frames=frames, refit_every=30, num_envs=workers)
     trainer.checks = []
     return trainer
 
 
 def _assert_every_worker_acts_with_the_synced_novice(trainer, result):
     checks = trainer.checks
-    assert len(checks) == result.frames // trainer.frames_per_batch
+    assert len(checks) == result.frames // collection_batch(result.frames, 30, trainer.num_envs)
     for check in checks:
         assert max(check["loc_error"]) < 1e-5 and max(check["scale_error"]) < 1e-5, check
     # the novice did change under the workers: conditioned before the first refit, then refitted,
@@ -83,7 +77,7 @@ def _assert_every_worker_acts_with_the_synced_novice(trainer, result):
 def test_every_worker_acts_with_the_refitted_novice_multiprocessing():
     trainer = _trainer("multiprocessing")
     result = trainer.train()
-    assert trainer.num_workers == 2 and result.num_envs == 2 and result.frames == 130
+    assert not trainer.in_process and result.num_envs == 2 and result.frames == 130
     _assert_every_worker_acts_with_the_synced_novice(trainer, result)
 
 
@@ -100,8 +94,8 @@ def test_ray_collector_runs_the_loop_on_a_local_ray_instance():
 
 
 def _recipe_cfg(**collector):
-    cfg = _compose("devdagger", ["protocol=paper", "protocol.eval_episodes=2", "collector.total_frames=120",
-                                 "diagnostics.episodes=0", "evaluation.baselines=false", "progress=false", "logger=none"], CONF)
+    cfg = compose("devdagger", ["protocol=paper", "protocol.eval_episodes=2", "collector.total_frames=120",
+                                "diagnostics.episodes=0", "evaluation.baselines=false", "progress=false", "logger=none"])
     cfg["collector"].update(collector)
     return cfg
 
@@ -128,8 +122,9 @@ def test_recipe_runs_on_two_workers_and_on_ray(tmp_path):
 
 
 def test_worker_env_factories_pickle_and_seed_their_share_of_the_fleet():
-    protocol = make_protocol(PROTOCOL)
-    fns = make_training_env_fns({"name": "CartPole-v1"}, protocol, {"name": "pid"}, GATE, seed=3, num_workers=3, num_envs=2)
+    cfg = RecipeConfig.from_dict({"protocol": PROTOCOL, "gate": GATE, "seed": 3,
+                                  "collector": {"num_workers": 3, "num_envs": 2, "total_frames": 120}})
+    fns = make_training_env_fns(cfg)
     fns = pickle.loads(pickle.dumps(fns))  # spawn pickles them
     assert [fn.keywords["seeds"] for fn in fns] == [[3000, 3001], [3002, 3003], [3004, 3005]]
     assert len({fn.keywords["gate_seed"] for fn in fns}) == 3
@@ -156,14 +151,14 @@ def test_worker_env_factories_pickle_and_seed_their_share_of_the_fleet():
 )
 def test_bad_worker_options_fail_early_naming_the_field(collector, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):
-        check_config(_recipe_cfg(**collector))
+        RecipeConfig.from_dict(_recipe_cfg(**collector))
 
 
 def test_ray_address_reaches_ray_init():
-    assert workers_options({"backend": "ray", "ray_address": "auto", "num_workers": 4})["ray_init_config"] == {"address": "auto"}
-    local = workers_options({"backend": "ray", "num_workers": 4})["ray_init_config"]
+    assert CollectorConfig(backend="ray", ray_address="auto", num_workers=4).ray_init_config == {"address": "auto"}
+    local = CollectorConfig(backend="ray", num_workers=4).ray_init_config
     assert local["num_cpus"] == 4
-    assert workers_options({"num_workers": 4})["ray_init_config"] is None
+    assert CollectorConfig(num_workers=4).ray_init_config is None
 
 
 def test_resume_with_workers_is_refused(tmp_path):

@@ -1,19 +1,238 @@
-"""State-based DevDAgger on cart-pole: the GP novice acts; the expert is queried only where the GP is uncertain.
+"""BC, vanilla DAgger and DevDAgger on cart-pole, from the state or from pixels: one script, three configs.
 
 Usage (from the repository root; any config field can be overridden, hydra style)::
 
-    python recipes/devdagger/devdagger.py                                # standard protocol, seed 0
+    python recipes/devdagger/devdagger.py                              # DevDAgger, standard protocol, seed 0
     python recipes/devdagger/devdagger.py protocol=paper seed=3
-    python recipes/devdagger/devdagger.py -m seed=0,1,2,3,4 protocol=paper  # five seeds
-    python recipes/devdagger/devdagger.py resume=outputs/devdagger/<run>          # continue a killed run
+    python recipes/devdagger/devdagger.py --config-name=dagger         # vanilla DAgger (beta-mixture gate)
+    python recipes/devdagger/devdagger.py --config-name=bc             # behaviour cloning on expert demos
+    python recipes/devdagger/devdagger.py env.from_pixels=true         # the visual novice (CNN + GP)
+    python recipes/devdagger/devdagger.py -m seed=0,1,2,3,4 protocol=paper
+    python recipes/devdagger/devdagger.py resume=outputs/devdagger/<run>   # continue a killed run
 
-Writes to the run folder (hydra's run dir): logs/, checkpoint/, results.json and novice.pt.
-The config is recipes/conf/devdagger.yaml; the run itself, top to bottom, is
-torchrl_devdagger.recipe.run_recipe (make env, expert, gate, novice, collector; train; evaluate).
+The configs are ``recipes/conf/{devdagger,dagger,bc}.yaml`` over ``recipes/conf/base.yaml``; every field
+is documented in :mod:`torchrl_devdagger.config`. A run writes ``results.json``, ``novice.pt``, ``logs/``
+and ``checkpoint/`` to its run folder (hydra's run dir).
 """
-from pathlib import Path
+from __future__ import annotations
 
-from torchrl_devdagger.recipe import hydra_entry_point
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from torchrl_devdagger.config import RecipeConfig
+from torchrl_devdagger.dagger import DAggerTrainer, EnvSnapshot, GPLearner, RunCheckpoint, make_collector
+from torchrl_devdagger.dagger.trainer import BATCHED_RESUME_ERROR, WORKERS_RESUME_ERROR
+from torchrl_devdagger.evaluation import evaluate_policy
+from torchrl_devdagger.evaluation.curve import LearningCurve, curve_frames
+from torchrl_devdagger.evaluation.diagnostics import run_diagnostics
+from torchrl_devdagger.factories import (
+    eval_seeds,
+    make_dataset,
+    make_eval_env_fn,
+    make_expert,
+    make_gate,
+    make_learner,
+    make_logger,
+    make_training_env,
+    make_training_env_fns,
+    training_env_seeds,
+)
+
+
+def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
+    """Trains a novice as ``cfg`` says (a :class:`RecipeConfig` or a mapping of its groups), evaluates it
+    beside the expert and a random policy, and writes the results to ``run_dir``."""
+    cfg = cfg if isinstance(cfg, RecipeConfig) else RecipeConfig.from_dict(cfg)
+    if cfg.resume and not cfg.collector.in_process:
+        raise ValueError(WORKERS_RESUME_ERROR)
+    if cfg.resume and cfg.collector.num_envs > 1:
+        raise ValueError(BATCHED_RESUME_ERROR)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    checkpoint = RunCheckpoint(run_dir) if cfg.resume else None
+
+    # ---- make the expert and gate (in the env), the novice, the dataset and the logger
+    continuous = cfg.env.continuous
+    if cfg.collector.in_process:
+        env = make_training_env(cfg, make_expert(cfg.expert, continuous=continuous), make_gate(cfg.gate, seed=cfg.seed))
+        env.append_transform(EnvSnapshot())  # what a checkpoint needs to resume exactly
+        if checkpoint is not None:
+            checkpoint.restore_env(env)  # the collector's first reset continues the killed run's episode
+    else:
+        env = make_training_env_fns(cfg)  # one picklable factory per worker
+    learner = make_learner(cfg.novice, env=cfg.env, encoder=cfg.encoder, device=cfg.device, seed=cfg.seed)
+    pairs_key = getattr(learner, "pairs_key", None)
+    dataset = make_dataset(cfg.dataset, input_key=cfg.env.input_key, total_frames=cfg.total_frames,
+                           extra_keys=(pairs_key,) if pairs_key is not None else (), learner=learner,
+                           labels_between_refits=cfg.labels_between_refits)
+    logger = make_logger(cfg.logger, run_dir)
+    make_eval_env = make_eval_env_fn(cfg)
+    seeds = eval_seeds(cfg.seed, cfg.protocol.eval_episodes)
+
+    # ---- make the collector: TorchRL's, running the novice; the env's query transform labels
+    collector = make_collector(
+        env, learner.policy, frames_per_batch=cfg.frames_per_batch,
+        total_frames=cfg.total_frames - (checkpoint.frames if checkpoint is not None else 0),
+        backend=cfg.collector.backend, policy_device=cfg.device if cfg.device != "cpu" else None,
+        ray_init_config=cfg.collector.ray_init_config,
+    )
+    trainer = DAggerTrainer(
+        collector, learner, dataset, total_frames=cfg.total_frames, refit_every=cfg.refit_every,
+        num_envs=cfg.collector.all_envs, input_key=cfg.env.input_key, logger=logger, run_dir=run_dir,
+        checkpoint=checkpoint,
+    )
+    curve = None
+    if cfg.evaluation.curve_points:
+        at = curve_frames(cfg.evaluation.curve_points, cfg.total_frames, cfg.frames_per_batch)
+        curve = LearningCurve(make_eval_env, eval_seeds(cfg.seed, cfg.evaluation.curve_episodes), cfg.protocol.max_steps, at)
+
+    # ---- collect: labels to the dataset, a refit when due, weights to the workers, log, checkpoint
+    bar = _progress_bar(cfg.total_frames, trainer.frames) if cfg.progress else None
+    start = time.perf_counter()
+    try:
+        for data in collector:
+            trainer.store(data)  # the batch's labels, in time order
+            fit = trainer.refit() if trainer.refit_due() else {}  # the novice on the whole dataset
+            trainer.log(fit)
+            trainer.stop_if_expert_failed()  # an expert that gave up: checkpoint every label, then raise
+            trainer.sync()  # the refitted (or conditioned) novice to the collector's workers
+            trainer.result.wall_seconds += time.perf_counter() - start
+            if curve is not None:
+                curve(trainer)  # not counted in the training time; never draws from the global RNG
+            start = time.perf_counter()
+            if fit or trainer.finished:
+                trainer.save()  # batches without a refit change nothing a resume could lose
+            if bar is not None:
+                bar.update(data.numel())
+                bar.set_postfix(trainer.postfix(), refresh=False)
+    finally:
+        if bar is not None:
+            bar.close()
+        collector.shutdown()
+    train = trainer.result
+
+    # ---- evaluate the novice, the expert and a random policy on the same seeds, disjoint from training
+    stats = {"novice": evaluate_policy(learner.policy, make_eval_env, seeds, cfg.protocol.max_steps)}
+    if cfg.evaluation.baselines:
+        expert = make_expert(cfg.expert, continuous=continuous)
+        stats["expert"] = evaluate_policy(expert, make_eval_env, seeds, cfg.protocol.max_steps, reset_policy=expert.reset)
+        stats["random"] = evaluate_policy(None, make_eval_env, seeds, cfg.protocol.max_steps)
+    if logger is not None:
+        for name, s in stats.items():
+            logger.log_scalar(f"eval/{name}_balanced_duration", s.mean_balanced_duration, step=train.frames)
+
+    # ---- results: results.json (last, and whole: it marks a finished run) and novice.pt
+    results = _results(cfg, train, stats, seeds)
+    if isinstance(learner, GPLearner):
+        results["calibration"] = run_diagnostics(cfg, learner, dataset, run_dir)
+        gp = learner.module
+        results["novice_hyperparameters"] = {
+            "outputscale": gp.outputscale.tolist(), "noise": gp.noise.tolist(),
+            "lengthscale": gp.lengthscale.reshape(-1).tolist(), "prior_std": gp.prior_std.tolist(),
+        }
+        gp.save(run_dir / "novice.pt")  # atomic: a temporary file, then a rename
+    else:
+        _write_atomically(run_dir / "novice.pt", lambda path: torch.save(learner.module.state_dict(), path))
+    _write_atomically(run_dir / "results.json", lambda path: path.write_text(json.dumps(results, indent=2)))
+    if cfg.collector.in_process:
+        env.close(raise_if_closed=False)  # the collector may have closed it
+    return results
+
+
+def _results(cfg: RecipeConfig, train, stats, seeds) -> dict[str, Any]:
+    """The run's ``results.json``: labels, the evaluations, the collection's figures and the config."""
+    novice = stats["novice"]
+    final = {"frames": train.frames, "expert_labels": train.expert_labels, "mean_balanced_duration": novice.mean_balanced_duration,
+             "ci95": novice.ci95, "episodes": len(novice.episode_lengths)}
+    return {
+        "protocol": cfg.protocol.name,
+        "seed": cfg.seed,
+        "expert_labels": train.expert_labels,
+        "forced_labels": train.forced_labels,
+        "self_labels": train.self_labels,
+        **{name: s.to_dict() for name, s in stats.items()},
+        "train": {
+            **{k: getattr(train, k) for k in ("frames", "expert_steps", "context_switches", "refits", "failed_fits",
+                                               "refit_seconds", "episode_lengths", "thresholds", "labels_per_batch",
+                                               "num_envs", "labels_per_env", "novice_steps_per_env", "denied_queries",
+                                               "denied_per_env", "max_labels_per_step")},
+            "wall_seconds": train.wall_seconds,
+            "query_rate": train.expert_labels / max(train.frames, 1),
+            "warmup_steps": cfg.gate.warmup_steps,
+            "num_workers": cfg.collector.num_workers,
+            "backend": "in-process" if cfg.collector.in_process else cfg.collector.backend,
+            "env_seeds": training_env_seeds(cfg.seed, cfg.collector.all_envs),
+            "novice_share_per_env": train.novice_share_per_env(),
+        },
+        "curve": [*train.curve, final],
+        "eval_seeds": seeds,
+        "config": cfg.to_dict(),
+    }
+
+
+def format_table(results: dict[str, Any]) -> str:
+    """The run's evaluation table as aligned text."""
+    rows = [("policy", "balanced duration", "95% CI", "episodes", "expert labels")]
+    for name in ("novice", "expert", "random"):
+        if name in results:
+            s = results[name]
+            labels = str(results["expert_labels"]) if name == "novice" else "-"
+            rows.append((name, f"{s['mean_balanced_duration']:.1f}", f"+-{s['ci95']:.1f}", str(len(s["episode_lengths"])), labels))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(row, widths)) for row in rows)
+
+
+def _write_atomically(path: Path, write) -> None:
+    """``write(tmp)`` then an atomic rename to ``path``: a kill leaves the old file or the new one, never half of one."""
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _progress_bar(total: int, initial: int):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, desc="collection steps", unit="step")
+
+
+def main() -> None:
+    """The hydra entry point: composes the config (``--config-name`` picks bc, dagger or devdagger) and runs it."""
+    import hydra
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import DictConfig, OmegaConf
+
+    from torchrl_devdagger.config.store import register_configs
+
+    register_configs()
+
+    @hydra.main(config_path="../conf", config_name="devdagger", version_base=None)
+    def app(dict_cfg: DictConfig) -> None:
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+        cfg = RecipeConfig.from_dict(OmegaConf.to_container(dict_cfg, resolve=True))
+        run_dir = cfg.resume or HydraConfig.get().runtime.output_dir
+        results = run(cfg, run_dir)
+        train, name = results["train"], HydraConfig.get().job.config_name
+        steps = (f"{train['frames']} collection steps" if train["num_envs"] == 1 else
+                 f"{train['frames']} env steps ({train['frames'] // train['num_envs']} collection steps of {train['num_envs']} envs)")
+        print(f"\n{name}, {results['protocol']} protocol, seed {results['seed']}: {steps} in {train['wall_seconds']:.1f} s")
+        print(format_table(results))
+        if train["num_envs"] > 1:
+            print(f"{train['num_envs']} envs: expert labels per env {train['labels_per_env']}, novice-step share per env "
+                  f"{[round(x, 2) for x in train['novice_share_per_env']]}, {train['denied_queries']} queries denied by the budget")
+        print(f"run folder: {run_dir}")
+
+    app()
+
 
 if __name__ == "__main__":
-    hydra_entry_point("devdagger", Path(__file__).resolve().parents[1] / "conf")
+    main()

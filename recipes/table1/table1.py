@@ -4,7 +4,8 @@
     python recipes/table1/table1.py quick=true out=outputs/table1_quick   # smoke run of every row
     python recipes/table1/table1.py protocol=paper seeds=2 methods=[expert,random,state_il,state_devdagger] extra_methods=[]
 
-Every (protocol, method, seed) is one run of a recipe of ``recipes/conf`` (see ``utils.METHODS``),
+Every (protocol, method, seed) is one run of ``recipes/devdagger/devdagger.py`` with a config of
+``recipes/conf`` (see ``utils.METHODS``),
 in its own worker process; finished runs are reused (``rerun=true`` reruns them). Writes, under
 ``out``: ``table1.md`` (mean balanced duration with a 95% interval, expert labels, the paper's
 figures), ``table1.csv`` (every evaluation episode of every run), ``table1.json`` and
@@ -21,7 +22,8 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]  # utils; jobs, compose
+from jobs import run_jobs  # noqa: E402
 from utils import (  # noqa: E402
     CONF,
     check_table_config,
@@ -33,8 +35,6 @@ from utils import (  # noqa: E402
     write_csv,
     write_json,
 )
-
-from torchrl_devdagger.jobs import run_jobs  # noqa: E402
 
 
 @hydra.main(config_path=".", config_name="config", version_base=None)

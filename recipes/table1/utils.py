@@ -15,11 +15,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from torchrl_devdagger.evaluation import summarize
-from torchrl_devdagger.jobs import Job, JobOutcome
-from torchrl_devdagger.recipe import eval_seeds
+from compose import CONF  # noqa: F401 (the table's config folder)
+from jobs import Job, JobOutcome
 
-CONF = Path(__file__).resolve().parent.parent / "conf"
+from torchrl_devdagger.evaluation import summarize
+from torchrl_devdagger.factories import eval_seeds
 
 PIX = ("env.from_pixels=true",)
 # Visual DevDAgger: the expert drives (and labels) the first episode and a uniform random action

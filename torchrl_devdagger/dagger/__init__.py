@@ -27,7 +27,9 @@ from torchrl_devdagger.dagger.learners import (
     negate,
 )
 from torchrl_devdagger.dagger.query_transform import ExpertQueryTransform
-from torchrl_devdagger.dagger.trainer import DAggerTrainer, TrainResult, find_query_transform
+from torchrl_devdagger.dagger.resume import EnvSnapshot, find_transform
+from torchrl_devdagger.dagger.stats import TrainResult, time_ordered
+from torchrl_devdagger.dagger.trainer import DAggerTrainer, RunCheckpoint
 
 __all__ = [
     "ActionFromLoc",
@@ -58,7 +60,10 @@ __all__ = [
     "TrainResult",
     "UncertaintyGate",
     "WarmupGate",
-    "find_query_transform",
+    "find_transform",
+    "EnvSnapshot",
+    "RunCheckpoint",
+    "time_ordered",
     "flip_width",
     "load_checkpoint",
     "make_gate",

@@ -10,10 +10,9 @@ from torchrl.collectors import BaseCollector, Collector
 from torchrl.envs import EnvBase
 
 from torchrl_devdagger._validation import check_choice, check_int
+from torchrl_devdagger.config.run import BACKENDS
 
 __all__ = ["BACKENDS", "make_collector", "sync_policy"]
-
-BACKENDS = ("multiprocessing", "ray")
 
 
 def make_collector(
@@ -44,7 +43,8 @@ def make_collector(
     Ray instance or the cluster ``ray_init_config`` points at, e.g. ``{"address": "auto"}``).
 
     Workers read the policy's weights only at a :func:`sync_policy`; the trainer calls it after
-    each batch that changed the novice.
+    each batch that changed the novice. Each multiprocessing worker runs one torch thread
+    (TorchRL's ``num_sub_threads``).
 
     Args:
         env: the env, or the workers' env factories.

@@ -16,11 +16,10 @@ from torchrl.data.replay_buffers.samplers import RandomSampler
 from torchrl.data.replay_buffers.writers import TensorDictRoundRobinWriter
 
 from torchrl_devdagger._validation import check_choice, check_int
+from torchrl_devdagger.config.run import LABEL_MODES, WHEN_FULL
 
 __all__ = ["LabelledReplayBuffer", "LowestStdWriter", "LABEL_MODES", "WHEN_FULL"]
 
-LABEL_MODES = ("expert", "expert_and_novice")
-WHEN_FULL = ("error", "drop_oldest", "drop_lowest_std")
 _METADATA = "labelled_buffer.json"  # written by LabelledReplayBuffer.dumps beside TorchRL's own files
 
 

@@ -16,6 +16,12 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from torchrl_devdagger._validation import check_choice, check_int, check_positive, check_probability
+from torchrl_devdagger.config.gate import (
+    GATE_STDS,
+    BetaMixtureGateConfig,
+    QuantileGateConfig,
+    UncertaintyGateConfig,
+)
 
 __all__ = [
     "AlwaysQuery",
@@ -145,9 +151,14 @@ class UncertaintyGate(Gate):
         tensor([False,  True])
     """
 
-    def __init__(self, alpha: float = 0.7, std: str = "predictive", prior: str | None = None):
+    def __init__(
+        self,
+        alpha: float = UncertaintyGateConfig.alpha,
+        std: str = UncertaintyGateConfig.std,
+        prior: str | None = UncertaintyGateConfig.prior,
+    ):
         self.alpha = check_positive("gate.alpha", alpha)
-        self.std = check_choice("gate.std", std, ("predictive", "latent"))
+        self.std = check_choice("gate.std", std, GATE_STDS)
         if prior is None:
             prior = "total" if self.std == "predictive" else "latent"
         self.prior = check_choice("gate.prior", prior, ("total", "latent"))
@@ -232,7 +243,7 @@ class BetaMixtureGate(_RandomGate):
 
     decides_takeover = True
 
-    def __init__(self, gamma: float = 0.995, seed: int | None = None):
+    def __init__(self, gamma: float = BetaMixtureGateConfig.gamma, seed: int | None = None):
         super().__init__(seed)
         self.gamma = check_probability("gate.gamma", gamma)
         if self.gamma == 0:
@@ -307,11 +318,17 @@ class QuantileGate(Gate):
         tensor([True])
     """
 
-    def __init__(self, rate: float, std: str = "predictive", window: int = 200, min_history: int = 10):
+    def __init__(
+        self,
+        rate: float,
+        std: str = QuantileGateConfig.std,
+        window: int = QuantileGateConfig.window,
+        min_history: int = QuantileGateConfig.min_history,
+    ):
         self.rate = check_probability("gate.rate", rate)
         if self.rate == 0:
             raise ValueError("gate.rate=0 is not allowed: it must be in (0, 1] (NeverQuery never asks).")
-        self.std = check_choice("gate.std", std, ("predictive", "latent"))
+        self.std = check_choice("gate.std", std, GATE_STDS)
         self.std_key: NestedKey = "scale" if self.std == "predictive" else "latent_scale"
         self.window = check_int("gate.window", window, minimum=1)
         self.min_history = check_int("gate.min_history", min_history, minimum=1)

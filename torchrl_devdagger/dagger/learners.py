@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -13,7 +14,11 @@ from torchrl.modules import MLP
 from torchrl.objectives import BCLoss
 
 from torchrl_devdagger._validation import check_choice, check_int, check_positive
+from torchrl_devdagger.config.novice import TRAIN_FEATURE_SCHEDULES
+from torchrl_devdagger.config.recipe import required_gp_capacity
 from torchrl_devdagger.modules.ensemble import MLPEnsemble
+from torchrl_devdagger.modules.gp.deep_kernel import fit_deep_kernel
+from torchrl_devdagger.modules.gp.serialization import pad_data_buffers, trim_data_buffers
 
 __all__ = [
     "NoviceLearner",
@@ -70,7 +75,6 @@ def flip_width(x: torch.Tensor) -> torch.Tensor:
     return x.flip(-1)
 
 
-TRAIN_FEATURE_SCHEDULES = ("never", "always", "growth")
 
 
 class GPLearner(NoviceLearner):
@@ -93,7 +97,7 @@ class GPLearner(NoviceLearner):
     holds twice as many points.
 
     A visual novice (a GP whose ``feature`` is a CNN encoder) also trains its encoder: the
-    deep-kernel fit ``gp.fit(train_feature=True, **feature_fit_options)``. It is the expensive
+    deep-kernel fit ``fit_deep_kernel(gp, **feature_fit_options)``. It is the expensive
     part of a refit, so ``train_feature`` says when it runs: ``"always"``, ``"never"`` (a fixed
     encoder), or ``"growth"`` (default): at the first refit and whenever the dataset has grown by
     the factor ``feature_growth`` since the last encoder fit; the refits in between fit the GP
@@ -112,6 +116,8 @@ class GPLearner(NoviceLearner):
         aux_transform (callable, optional): maps ``rows[aux_key]`` to the auxiliary targets.
         pairs_key (NestedKey, optional): dataset entry of the observation that followed each input
             (``("next", "pixels")``): the consecutive pairs of the self-supervised loss.
+        feature_fit (callable): the deep-kernel fit, ``feature_fit(gp, **options)``. Defaults to
+            :func:`~torchrl_devdagger.modules.fit_deep_kernel`.
     """
 
     def __init__(
@@ -127,6 +133,7 @@ class GPLearner(NoviceLearner):
         aux_key: NestedKey | None = None,
         aux_transform=None,
         pairs_key: NestedKey | None = None,
+        feature_fit: Callable[..., Any] = fit_deep_kernel,
     ):
         self.module = gp
         self.condition_online = bool(condition_online)
@@ -140,6 +147,7 @@ class GPLearner(NoviceLearner):
         self.aux_key = aux_key
         self.aux_transform = aux_transform
         self.pairs_key = pairs_key
+        self.feature_fit = feature_fit
         self.policy = gp
         self._feature_fit_size = 0  # dataset rows at the last encoder fit
 
@@ -164,24 +172,10 @@ class GPLearner(NoviceLearner):
             self.module.extend(x, y)
 
     def required_capacity(self, max_rows: int, labels_between_refits: int, total_labels: int | None = None) -> int:
-        """The most points the GP holds in a run whose dataset keeps at most ``max_rows`` rows.
-
-        A refit sets the GP's data to the dataset (at most ``max_rows`` rows); with
-        ``condition_online`` each label until the next refit is added on top (at most
-        ``labels_between_refits``: the env steps of one refit period). A run cannot take more than
-        ``total_labels`` labels (its collection steps), if given. Mirrored labels double it all.
-
-        Examples:
-            >>> learner = GPLearner(GPPolicy(2, 1, capacity=5000), mirror=True)  # doctest: +SKIP
-            >>> learner.required_capacity(2000, 30)  # doctest: +SKIP
-            4060
-        """
-        rows = check_int("dataset.max_size", max_rows, minimum=1)
-        if self.condition_online:
-            rows += check_int("collector.refit_every", labels_between_refits, minimum=0)
-        if total_labels is not None:
-            rows = min(rows, check_int("collector.total_frames", total_labels, minimum=0))
-        return rows * (2 if self.mirror else 1)
+        """The most points the GP holds in a run whose dataset keeps at most ``max_rows`` rows (see
+        :func:`~torchrl_devdagger.config.required_gp_capacity`)."""
+        return required_gp_capacity(max_rows, labels_between_refits, total_labels,
+                                    condition_online=self.condition_online, mirror=self.mirror)
 
     def check_capacity(self, max_rows: int, labels_between_refits: int, total_labels: int | None = None) -> int:
         """Raises a ``ValueError`` before a run whose GP would overflow its fixed-capacity buffers.
@@ -230,7 +224,7 @@ class GPLearner(NoviceLearner):
                     raise ValueError("GPLearner: a self-supervised loss needs the dataset rows (refit(..., rows=...)).")
                 pairs = torch.stack([inputs, rows.get(self.pairs_key)], 1)  # consecutive frame stacks
                 options["unlabelled_pairs"] = torch.cat([pairs, self.mirror_inputs(pairs)]) if self.mirror else pairs
-            result = self.module.fit(train_feature=True, **options)
+            result = self.feature_fit(self.module, **options)
             self._feature_fit_size = n
             info["feature_fit"] = 1.0
         else:
@@ -239,27 +233,19 @@ class GPLearner(NoviceLearner):
         info.update({"fit_seconds": time.perf_counter() - start, "fit_ok": float(ok)})
         return info
 
-    # The GP's training buffers have a fixed capacity (for weight sync); a checkpoint keeps only
-    # their filled rows (a visual novice's 2000-frame buffer is 200 MB, mostly empty early on).
-    _DATA_BUFFERS = ("train_inputs", "train_targets")
-
     def state_dict(self) -> dict[str, Any]:
+        # the GP's training buffers have a fixed capacity (for weight sync): keep only their filled rows
         state = {"module": self.module.state_dict(), "feature_fit_size": self._feature_fit_size}
         n = getattr(self.module, "n_data", None)
         if n is not None:  # a GPPolicy
-            state["module"] = {k: v[:n].clone() if k in self._DATA_BUFFERS else v for k, v in state["module"].items()}
+            state["module"] = trim_data_buffers(state["module"], int(n))
             state["data_rows"] = int(n)
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         module = dict(state["module"])
         if "data_rows" in state:
-            n = int(state["data_rows"])
-            for key in self._DATA_BUFFERS:
-                rows = module[key]
-                full = torch.zeros((self.module.capacity, *rows.shape[1:]), dtype=rows.dtype, device=rows.device)
-                full[:n] = rows[:n]
-                module[key] = full
+            module = pad_data_buffers(module, int(state["data_rows"]), self.module.capacity)
         self.module.load_state_dict(module)
         self._feature_fit_size = int(state.get("feature_fit_size", 0))
 

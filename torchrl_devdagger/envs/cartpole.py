@@ -6,13 +6,15 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
-from torchrl.envs import CatFrames, Compose, GymEnv, StepCounter, TransformedEnv
+from torchrl.data import Categorical, OneHot
+from torchrl.envs import Compose, StepCounter, TransformedEnv
+from torchrl.envs import GymEnv as _TorchRLGymEnv
 
 from torchrl_devdagger._validation import check_choice, check_int, check_probability
 from torchrl_devdagger.envs.continuous_cartpole import CONTINUOUS_CARTPOLE_ID, register
 from torchrl_devdagger.envs.fast_render import RenderFrames, check_crop
 from torchrl_devdagger.envs.finite import NONFINITE_MODES, NonFiniteGuard
-from torchrl_devdagger.envs.pixels import CART_CROP, ResizeFrames
+from torchrl_devdagger.envs.pixels import CART_CROP, CatFrames, ResizeFrames
 from torchrl_devdagger.envs.random_action import RandomActionTransform
 
 __all__ = ["make_cartpole_env", "make_env", "ENV_NAMES", "RENDERERS"]
@@ -45,6 +47,25 @@ _OPTIONS = (
     "seed",
     "device",
 )
+
+
+class GymEnv(_TorchRLGymEnv):
+    """TorchRL's :class:`~torchrl.envs.GymEnv`, handing a single categorical action to gymnasium as an ``int``.
+
+    TorchRL's :meth:`read_action` converts it to numpy through the action spec, then to ``int``;
+    this takes the ``int`` of the tensor directly (the same value). Other actions (continuous,
+    one-hot, batched) go through TorchRL's conversion.
+    """
+
+    def read_action(self, action):
+        categorical = self.__dict__.get("_categorical_action")
+        if categorical is None:
+            spec = self.action_spec
+            categorical = isinstance(spec, Categorical) and not isinstance(spec, OneHot) and not self._is_batched
+            self.__dict__["_categorical_action"] = categorical
+        if categorical and isinstance(action, torch.Tensor) and action.numel() == 1:
+            return int(action)
+        return super().read_action(action)
 
 
 def make_cartpole_env(

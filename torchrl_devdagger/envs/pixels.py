@@ -8,13 +8,13 @@ import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, TensorSpec
-from torchrl.envs.transforms import ObservationTransform
+from torchrl.envs.transforms import CatFrames as _TorchRLCatFrames, ObservationTransform
 from torchrl.envs.transforms.utils import _set_missing_tolerance
 from torchrl.envs.transforms.transforms import _apply_to_composite
 
 from torchrl_devdagger._validation import check_int
 
-__all__ = ["ResizeFrames", "CART_CROP"]
+__all__ = ["ResizeFrames", "CatFrames", "CART_CROP"]
 
 # Rows 140..340 of gymnasium's 400x600 cart-pole frame hold the track, the cart and the pole at
 # any angle before termination (cart top at y=100 from the bottom, pole 125 px long). Cropping
@@ -83,17 +83,18 @@ class ResizeFrames(ObservationTransform):
             top, left, height, width = self.crop
             frame = frame[..., top : top + height, left : left + width]
         batch = frame.shape[:-3]
-        frame = frame.reshape(-1, *frame.shape[-3:])
+        if len(batch) != 1:  # F.interpolate takes [N, C, H, W]
+            frame = frame.unsqueeze(0) if not batch else frame.reshape(-1, *frame.shape[-3:])
         if not frame.dtype.is_floating_point and frame.dtype != torch.uint8:
             frame = frame.to(torch.uint8)
-        small = F.interpolate(
-            frame, size=(self.size, self.size), mode="bilinear", antialias=True, align_corners=False
-        )
+        small = F.interpolate(frame, size=(self.size, self.size), mode="bilinear", antialias=True, align_corners=False)
         if small.dtype == torch.uint8:
             small = small.to(torch.float32).div_(255.0)
         else:
             small = small.to(torch.float32).clamp_(0.0, 1.0)
-        return small.reshape(*batch, *small.shape[-3:])
+        if len(batch) != 1:
+            small = small.squeeze(0) if not batch else small.reshape(*batch, *small.shape[-3:])
+        return small
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         with _set_missing_tolerance(self, True):
@@ -117,3 +118,44 @@ class ResizeFrames(ObservationTransform):
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(size={self.size}, crop={self.crop}, keys={self.in_keys})"
+
+
+class CatFrames(_TorchRLCatFrames):
+    """TorchRL's :class:`~torchrl.envs.CatFrames` with a cheaper env step; called the same way.
+
+    Same arguments, outputs, buffer (``_cat_buffers_<key>``, so the same ``state_dict()``) and
+    reset behaviour. On a step that resets nothing, the new stack is one concatenation of the
+    buffer's newest frames and the new frame, copied back into the buffer (TorchRL's rolls the
+    buffer, copies the frame in and clones it). Resets, the first call (which creates the
+    buffer), and data whose shape, dtype or device differs from the buffer's go through
+    TorchRL's code.
+    """
+
+    def _call(self, next_tensordict: TensorDictBase, _reset=None) -> TensorDictBase:
+        if _reset is not None or self.future or self.mask_key is not None:
+            return super()._call(next_tensordict, _reset=_reset)
+        dim, buffers = self.dim, self._buffers
+        stacks = []
+        for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True):
+            buffer = buffers.get(f"_cat_buffers_{in_key}")
+            data = next_tensordict.get(in_key)
+            if (
+                buffer is None
+                or isinstance(buffer, torch.nn.parameter.UninitializedBuffer)
+                or data.dtype != buffer.dtype
+                or data.device != buffer.device
+                or data.ndim != buffer.ndim
+            ):
+                return super()._call(next_tensordict)
+            axis = data.ndim + dim
+            d = data.shape[axis]
+            if d > buffer.shape[axis]:
+                return super()._call(next_tensordict)
+            kept = buffer.narrow(axis, d, buffer.shape[axis] - d)
+            if kept.shape[:axis] != data.shape[:axis] or kept.shape[axis + 1 :] != data.shape[axis + 1 :]:
+                return super()._call(next_tensordict)
+            stacks.append((buffer, out_key, torch.cat((kept, data), axis)))
+        for buffer, out_key, stack in stacks:
+            buffer.copy_(stack)
+            next_tensordict.set(out_key, stack)
+        return next_tensordict

@@ -1,28 +1,35 @@
 """TensorDict modules of torchrl-devdagger: the Gaussian-process novice, its feature steps, pixel encoders and an MLP ensemble."""
-from torchrl_devdagger.modules._exact_predictor import ExactGPPredictor
+from torchrl_devdagger.modules.batchnorm import recompute_batchnorm_statistics
+from torchrl_devdagger.modules.encoders import ENCODER_ARCHITECTURES, PixelEncoder, make_encoder
 from torchrl_devdagger.modules.ensemble import MLPEnsemble
 from torchrl_devdagger.modules.features import FeatureScaling
-from torchrl_devdagger.modules.gp_model import (
+from torchrl_devdagger.modules.gp import (
     BatchIndependentExactGP,
-    exact_marginal_log_likelihood,
-    make_likelihood,
-)
-from torchrl_devdagger.modules.gp_policy import FitResult, GPFitWarning, GPPolicy
-from torchrl_devdagger.modules.encoders import ENCODER_ARCHITECTURES, PixelEncoder, make_encoder
-from torchrl_devdagger.modules.deep_kernel import (
     DeepKernelFit,
     DeepKernelFitResult,
+    ExactGPPredictor,
+    FitResult,
+    GPConfig,
+    GPFitWarning,
+    GPPolicy,
+    SparseGPPredictor,
+    exact_marginal_log_likelihood,
     fit_deep_kernel,
-    recompute_batchnorm_statistics,
+    fit_hyperparameters,
+    make_likelihood,
 )
+from torchrl_devdagger.modules.registry import build_feature, feature_config, register_feature
 
 __all__ = [
     "GPPolicy",
+    "GPConfig",
     "FeatureScaling",
     "MLPEnsemble",
     "FitResult",
     "GPFitWarning",
+    "fit_hyperparameters",
     "ExactGPPredictor",
+    "SparseGPPredictor",
     "BatchIndependentExactGP",
     "make_likelihood",
     "exact_marginal_log_likelihood",
@@ -33,4 +40,7 @@ __all__ = [
     "DeepKernelFitResult",
     "fit_deep_kernel",
     "recompute_batchnorm_statistics",
+    "register_feature",
+    "feature_config",
+    "build_feature",
 ]

@@ -19,7 +19,6 @@ in ``[0, 1]``) to ``[*batch, latent_dim]``. It is the ``feature`` module of a
 """
 from __future__ import annotations
 
-import contextlib
 import math
 from typing import Any, Mapping, Sequence
 
@@ -30,30 +29,11 @@ from torch.nn.utils import parametrize
 from torch.nn.utils.parametrizations import spectral_norm
 
 from torchrl_devdagger._validation import check_choice, check_int, check_positive
+from torchrl_devdagger.config.novice import ENCODER_ARCHITECTURES
+from torchrl_devdagger.modules.registry import register_feature
 
 __all__ = ["PixelEncoder", "make_encoder", "ENCODER_ARCHITECTURES"]
 
-#: Names accepted by ``PixelEncoder(architecture=...)``.
-ENCODER_ARCHITECTURES = ("plain", "spectral_residual")
-
-
-@contextlib.contextmanager
-def _one_thread():
-    """Runs a block of tiny single-image ops on one intra-op thread (restored after).
-
-    On shared cores, OpenMP threads wait for each other at every op: constructing a spectral
-    encoder's power iterations took 6 s with 2 threads and 0.04 s with one while another process
-    kept the second core busy.
-    """
-    prev = torch.get_num_threads()
-    if prev == 1:
-        yield
-        return
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(prev)
 
 
 class _ConvOperatorNorm(nn.Module):
@@ -76,7 +56,7 @@ class _ConvOperatorNorm(nn.Module):
         u = torch.randn(1, *in_shape, dtype=weight.dtype, device=weight.device)
         self.register_buffer("u", u / u.norm().clamp_min(1e-12))
         self.register_buffer("sigma", torch.ones((), dtype=weight.dtype, device=weight.device))
-        with torch.no_grad(), _one_thread():
+        with torch.no_grad():
             v = self._power_iteration(weight, 30)
             self.sigma.copy_((F.conv2d(self.u, weight, padding=self.padding) * v).sum())
 
@@ -122,6 +102,7 @@ class _SpectralResidualBlock(nn.Module):
         return x + self.conv_b(F.relu(self.conv_a(F.relu(x))))
 
 
+@register_feature
 class PixelEncoder(nn.Module):
     """CNN encoder of stacked frames: ``[*batch, C, H, W]`` in ``[0, 1]`` to ``[*batch, latent_dim]``.
 
@@ -312,6 +293,15 @@ class PixelEncoder(nn.Module):
             "state_head_dim": self.state_head_dim,
             "input_standardization": self.input_standardization,
         }
+
+    def to_config(self) -> dict[str, Any]:
+        """``{"type": "PixelEncoder", **config()}``: what :meth:`from_config` (and ``GPPolicy.load``) rebuilds."""
+        return {"type": "PixelEncoder", **self.config()}
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any]) -> "PixelEncoder":
+        """Rebuilds an encoder from :meth:`to_config` (or :meth:`config`); its weights come from a state dict."""
+        return make_encoder(config)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Latents ``[*batch, latent_dim]`` of images ``x`` ``[*batch, C, H, W]``."""

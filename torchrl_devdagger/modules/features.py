@@ -6,9 +6,12 @@ from typing import Any, Mapping, Sequence
 import torch
 from torch import nn
 
+from torchrl_devdagger.modules.registry import register_feature
+
 __all__ = ["FeatureScaling"]
 
 
+@register_feature
 class FeatureScaling(nn.Module):
     """Selects entries of the last dimension of an observation and multiplies each by a fixed scale.
 

@@ -1,1 +1,6 @@
+# The novice alone: no labels.
+defaults:
+  - never_schema
+  - _self_
+
 name: never

@@ -1,4 +1,7 @@
-# Control: query at random, at DevDAgger's query rate.
+# Control: query at random (set gate.rate to another gate's measured query rate, and the same warm-up).
+defaults:
+  - random_schema
+  - _self_
+
 name: random
 rate: 0.03
-warmup_steps: 0           # the expert drives and labels the first steps (as DevDAgger's warm-up, to compare like with like)

@@ -1,2 +1,6 @@
+defaults:
+  - logger_schema
+  - _self_
+
 backend: csv             # csv | tensorboard | wandb | none
 exp_name: ${hydra:job.config_name}

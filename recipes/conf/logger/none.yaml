@@ -1,1 +1,5 @@
+defaults:
+  - logger_schema
+  - _self_
+
 backend: none

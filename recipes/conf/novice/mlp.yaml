@@ -1,6 +1,7 @@
-# Plain MLP novice trained by TorchRL's BCLoss (MSE on the expert's command).
+# A plain MLP novice trained by TorchRL's BCLoss (MSE on the expert's command). Fields: torchrl_devdagger.config.MLPNoviceConfig.
+defaults:
+  - mlp_schema
+  - _self_
+
 kind: mlp
 features: paper
-num_cells: [64, 64]
-epochs: 300
-lr: 3.0e-3

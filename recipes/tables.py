@@ -3,7 +3,8 @@
 Every run evaluates on its own disjoint evaluation seeds. A row reports the mean balanced duration
 over all evaluation episodes of all its seeds with a 95% confidence interval, the mean number of
 expert labels, and (GP novices) the mean calibration figures of the novice's std. The scripts
-``recipes/state_table.py`` and ``recipes/visual_table.py`` are this module over their rows.
+``recipes/state_table.py`` and ``recipes/visual_table.py`` are this module over their rows (run one
+after the other, in this process; ``recipes/table1`` runs many in parallel).
 """
 from __future__ import annotations
 
@@ -15,12 +16,12 @@ from datetime import date
 from pathlib import Path
 from typing import Any
 
+from compose import CONF, compose, load_recipe
+
 from torchrl_devdagger.evaluation import EvalStats, summarize
-from torchrl_devdagger.recipe import run_recipe
 
 __all__ = ["Row", "RowResult", "run_row", "run_table", "format_table_markdown", "write_table", "table_cli"]
 
-CONF = Path(__file__).resolve().parent.parent / "recipes" / "conf"
 CALIBRATION_FIELDS = ("spearman_std_error", "auroc_far_near", "coverage_1sigma", "coverage_2sigma")
 
 
@@ -47,15 +48,6 @@ class RowResult:
     runs: list[dict[str, Any]] = field(default_factory=list)
 
 
-def _compose(recipe: str, overrides: Sequence[str], conf: Path) -> dict[str, Any]:
-    from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf
-
-    with initialize_config_dir(config_dir=str(conf), version_base=None, job_name=recipe):
-        cfg = compose(config_name=recipe, overrides=list(overrides))
-    return OmegaConf.to_container(cfg, resolve=True)
-
-
 def _mean(values: Sequence[float]) -> float:
     values = [v for v in values if v is not None and math.isfinite(v)]
     return sum(values) / len(values) if values else math.nan
@@ -71,7 +63,7 @@ def run_row(row: Row, *, seeds: Sequence[int], runs: Path, extra: Sequence[str] 
         if done.exists():
             results.append(json.loads(done.read_text()))
             continue
-        results.append(run_recipe(_compose(row.recipe, overrides, conf), run_dir))
+        results.append(load_recipe().run(compose(row.recipe, overrides, conf), run_dir))
     calibration = {k: _mean([r.get("calibration", {}).get(k) for r in results]) for k in CALIBRATION_FIELDS}
     return RowResult(
         row=row,

@@ -93,7 +93,7 @@ class BatchIndependentExactGP(gpytorch.models.ExactGP):
 
     Examples:
         >>> import torch, gpytorch
-        >>> from torchrl_devdagger.modules.gp_model import BatchIndependentExactGP, make_likelihood
+        >>> from torchrl_devdagger.modules.gp.model import BatchIndependentExactGP, make_likelihood
         >>> lik = make_likelihood(2).double()
         >>> x, y = torch.randn(10, 3, dtype=torch.float64), torch.randn(2, 10, dtype=torch.float64)
         >>> model = BatchIndependentExactGP(3, 2, lik, train_inputs=x, train_targets=y).double()
@@ -279,8 +279,8 @@ def exact_marginal_log_likelihood(
 
     Examples:
         >>> import torch, gpytorch
-        >>> from torchrl_devdagger.modules.gp_model import BatchIndependentExactGP, make_likelihood
-        >>> from torchrl_devdagger.modules.gp_model import exact_marginal_log_likelihood
+        >>> from torchrl_devdagger.modules.gp.model import BatchIndependentExactGP, make_likelihood
+        >>> from torchrl_devdagger.modules.gp.model import exact_marginal_log_likelihood
         >>> lik = make_likelihood(1).double()
         >>> x, y = torch.randn(20, 2, dtype=torch.float64), torch.randn(1, 20, dtype=torch.float64)
         >>> model = BatchIndependentExactGP(2, 1, lik, train_inputs=x, train_targets=y).double().train()

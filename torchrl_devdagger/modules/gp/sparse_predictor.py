@@ -21,13 +21,13 @@ import math
 import torch
 from linear_operator.utils.cholesky import psd_safe_cholesky
 
-from torchrl_devdagger.modules._exact_predictor import _MIN_VARIANCE, cached_tensor_bytes
+from torchrl_devdagger.modules.gp.predictor_base import PredictorBase
 
 __all__ = ["SparseGPPredictor", "INDUCING_JITTER", "kmeanspp_indices"]
 
 #: Jitter always added to the diagonal of the inducing kernel matrix divided by the outputscale
 #: (``R_ZZ + eps I``); the same value is used by the SGPR bound of the fit
-#: (:func:`~torchrl_devdagger.modules.gp_model.sgpr_collapsed_bound`).
+#: (:func:`~torchrl_devdagger.modules.gp.model.sgpr_collapsed_bound`).
 INDUCING_JITTER = 1e-6
 
 
@@ -61,7 +61,7 @@ def kmeanspp_indices(Z: torch.Tensor, num: int, seed: int) -> torch.Tensor:
     return chosen
 
 
-class SparseGPPredictor:
+class SparseGPPredictor(PredictorBase):
     """Cached SGPR posterior of ``m`` independent GPs with RBF-ARD kernels, in output units.
 
     Same interface as :class:`~torchrl_devdagger.modules.ExactGPPredictor` (``stacked``,
@@ -93,37 +93,13 @@ class SparseGPPredictor:
         dt = torch.float64
         F = train_features.to(dt)
         Fi = inducing_features.to(dt)
-        n, d = F.shape
-        M = Fi.shape[0]
-        m = lengthscale.shape[0]
+        d, M, m = F.shape[1], Fi.shape[0], lengthscale.shape[0]
         self.n, self.d, self.m, self.num_inducing = 0, d, m, M
         self.chunk_size = int(chunk_size)
-        input_mean, input_std = input_mean.to(dt), input_std.to(dt)
-        target_mean, target_std = target_mean.to(dt), target_std.to(dt)
-        lengthscale, outputscale, noise = lengthscale.to(dt), outputscale.to(dt), noise.to(dt)
-
-        inv_scale = 1.0 / (input_std.unsqueeze(0) * lengthscale)  # [m, d]
-        shift = input_mean.unsqueeze(0) * inv_scale
-        ysd2 = target_std.square()
-        self.latent_prior_var = outputscale * ysd2
-        self.noise_var = noise * ysd2
-        self.prior_std = (self.latent_prior_var + self.noise_var).sqrt()
-        self.latent_prior_std = self.latent_prior_var.sqrt()
-        if weights is not None:
-            weights, bias = weights.to(dt), bias.to(dt)
-            w_raw = weights / input_std.unsqueeze(0)
-            self.mean_weight = (w_raw * target_std.unsqueeze(-1)).T.contiguous()  # [d, m]
-            b_std = bias - (w_raw * input_mean.unsqueeze(0)).sum(-1)
-        else:
-            self.mean_weight = None
-            b_std = constant.to(dt) if constant is not None else torch.zeros(m, dtype=dt, device=F.device)
-        self.mean_bias = (target_mean + target_std * b_std).unsqueeze(-1)  # [m, 1]
-        self.prior_var2 = torch.stack((self.latent_prior_var + self.noise_var, self.latent_prior_var)).unsqueeze(-1)
-        self.min_var2 = torch.stack((self.noise_var, _MIN_VARIANCE * ysd2)).unsqueeze(-1)
-        self.mean_bias3 = self.mean_bias.unsqueeze(-1)
-        self._stats = (input_mean, input_std, target_mean, target_std)
-        self._mean_params = (weights, bias, b_std)
-        self.outputscale, self.noise = outputscale, noise
+        inv_scale, shift = self._fold(
+            F.device, input_mean=input_mean, input_std=input_std, target_mean=target_mean, target_std=target_std,
+            lengthscale=lengthscale, outputscale=outputscale, noise=noise, constant=constant, weights=weights, bias=bias,
+        )
 
         # inducing inputs in scaled units (centred, times 1/sqrt(2): kernel / s = exp(-|a - A|^2))
         h = math.sqrt(0.5)
@@ -146,15 +122,6 @@ class SparseGPPredictor:
         """``R_Za / s`` ``[m, M, N]`` for scaled points ``a`` ``[m, N, d]`` (quadratic expansion, clamped)."""
         t = torch.baddbmm(self.neg_sqn, self.A, a.mT, alpha=2.0)
         return t.sub_(torch.linalg.vecdot(a, a).unsqueeze(1)).clamp_max_(0.0).exp_()
-
-    def _residual(self, F: torch.Tensor, Y: torch.Tensor) -> torch.Tensor:
-        input_mean, input_std, target_mean, target_std = self._stats
-        weights, bias, b_std = self._mean_params
-        Ys = ((Y.to(torch.float64) - target_mean) / target_std).T  # [m, k]
-        if weights is not None:
-            Z = (F - input_mean) / input_std
-            return Ys - (Z @ weights.T + bias).T
-        return Ys - b_std.unsqueeze(-1)
 
     def _absorb(self, F: torch.Tensor, Y: torch.Tensor) -> None:
         """Adds ``G_k G_k^T`` and ``G_k r_k`` of the points ``F`` ``[k, d]`` (chunked over ``k``)."""
@@ -215,13 +182,3 @@ class SparseGPPredictor:
             mean = mean + (f.to(torch.float64) @ self.mean_weight).T.unsqueeze(0)
         std2 = var2.clamp_min(self.min_var2).sqrt_()
         return torch.cat((mean, std2), 0)
-
-    def __call__(self, f: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(loc, scale, latent_scale)``, each ``[N, m]`` float64 in output units."""
-        with torch.no_grad():
-            out = self.stacked(f).transpose(1, 2)
-        return out[0], out[1], out[2]
-
-    def memory_bytes(self) -> int:
-        """Bytes held by the cached tensors (``O(m M^2)``, independent of ``n``)."""
-        return cached_tensor_bytes(self)

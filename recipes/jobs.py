@@ -1,6 +1,6 @@
 """Many recipe runs in parallel worker processes: one job per (protocol, method, seed).
 
-A :class:`Job` is one training run of a recipe config (``recipes/conf``) or one evaluation of a
+A :class:`Job` is one training run of a recipe config (``recipes/conf``, run by ``recipes/devdagger/devdagger.py``) or one evaluation of a
 baseline policy (the PID expert, a random policy). :func:`run_jobs` runs them on a pool of
 ``spawn``-ed processes (one core each by default), longest first, and reuses every job whose
 ``results.json`` already exists (each run's output goes to its ``run.log``), so a killed table is continued by running it again. A job can
@@ -22,6 +22,12 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
+
+from compose import compose, load_recipe
+
+from torchrl_devdagger.config import EnvConfig, RecipeConfig
+from torchrl_devdagger.evaluation import evaluate_policy
+from torchrl_devdagger.factories import eval_seeds, make_eval_env_fn, make_expert
 
 __all__ = ["Job", "JobOutcome", "run_job", "run_jobs", "gated_query_rate", "BASELINES"]
 
@@ -76,18 +82,13 @@ def gated_query_rate(results: Sequence[Mapping[str, Any]]) -> float:
 
 
 def _evaluate_baseline(job: Job, conf: Path) -> dict[str, Any]:
-    from torchrl_devdagger.evaluation import evaluate_policy
-    from torchrl_devdagger.factories import make_eval_env_fn, make_expert_from_config, make_protocol
-    from torchrl_devdagger.recipe import eval_seeds
-    from torchrl_devdagger.tables import _compose
-
-    cfg = _compose("devdagger", [*job.overrides, "logger=none"], conf)
-    protocol = make_protocol(cfg["protocol"])
+    cfg = RecipeConfig.from_dict(compose("devdagger", [*job.overrides, "logger=none"], conf))
+    protocol = cfg.protocol
     seeds = eval_seeds(job.seed, protocol.eval_episodes)
-    make_env = make_eval_env_fn({"name": (cfg.get("env") or {}).get("name", "CartPole-v1")}, protocol)
+    make_env = make_eval_env_fn(cfg.replace(env=EnvConfig(name=cfg.env.name)))  # the state env
     start = time.perf_counter()
     if job.baseline == "expert":
-        expert = make_expert_from_config(cfg.get("expert"))
+        expert = make_expert(cfg.expert, continuous=cfg.env.continuous)
         stats = evaluate_policy(expert, make_env, seeds, protocol.max_steps, reset_policy=expert.reset)
     else:
         stats = evaluate_policy(None, make_env, seeds, protocol.max_steps)
@@ -126,12 +127,10 @@ def run_job(job: Job, conf: str | Path, *, threads: int = 1, keep_checkpoints: b
         run_dir.mkdir(parents=True, exist_ok=True)
         done.write_text(json.dumps(results, indent=2))
     else:
-        from torchrl_devdagger.recipe import run_recipe
-        from torchrl_devdagger.tables import _compose
-
-        cfg = _compose(job.recipe, [*job.overrides, f"seed={job.seed}", "progress=false", "logger=none"], Path(conf))
-        resume = (run_dir / "checkpoint").exists() or (run_dir / "checkpoint.prev").exists()
-        results = run_recipe(cfg, run_dir, resume=resume)
+        overrides = [*job.overrides, f"seed={job.seed}", "progress=false", "logger=none", f"threads={max(1, int(threads))}"]
+        if (run_dir / "checkpoint").exists() or (run_dir / "checkpoint.prev").exists():
+            overrides.append(f"resume={run_dir}")  # a killed run continues where it stopped
+        results = load_recipe().run(compose(job.recipe, overrides, Path(conf)), run_dir)
     if not keep_checkpoints:
         for name in ("checkpoint", "checkpoint.prev", "checkpoint.tmp"):
             shutil.rmtree(run_dir / name, ignore_errors=True)

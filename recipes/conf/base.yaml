@@ -1,0 +1,18 @@
+# What the BC, vanilla DAgger and DevDAgger recipes share. Every field of every group, its default,
+# allowed values and a one-line doc: the dataclasses of torchrl_devdagger/config (RecipeConfig and
+# the group configs), which hydra uses as the schema here; `--cfg job` prints the composed config.
+defaults:
+  - recipe_schema            # torchrl_devdagger.config.RecipeConfig
+  - protocol: standard       # standard | paper (the paper's Table 1 protocol); presets in torchrl_devdagger/config/env.py
+  - novice: gp               # gp | gp_paper | mlp | ensemble
+  - gate: uncertainty        # uncertainty | uncertainty_paper | random | quantile | beta_mixture | always | never
+  - encoder: state_aux       # the visual novice's CNN (env.from_pixels=true): paper | state_aux | spectral | self_supervised
+  - logger: csv              # csv | tensorboard | wandb | none
+  - _self_
+
+hydra:
+  run:
+    dir: outputs/${hydra:job.config_name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${hydra:job.config_name}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}

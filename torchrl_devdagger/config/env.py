@@ -1,0 +1,183 @@
+"""The ``env``, ``expert`` and ``protocol`` groups: the task a recipe runs, who labels it, how it is evaluated."""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, ClassVar, Optional
+
+from torchrl_devdagger._validation import check_bool, check_choice, check_int, check_positive, check_probability
+from torchrl_devdagger.config._base import ConfigBase
+
+__all__ = [
+    "ENV_NAMES",
+    "EXPERT_NAMES",
+    "NONFINITE_MODES",
+    "PROTOCOLS",
+    "PROTOCOL_NAMES",
+    "RENDERERS",
+    "EnvConfig",
+    "ExpertConfig",
+    "ProtocolConfig",
+]
+
+#: Env names the recipes take, and whether each is the continuous-force cart-pole.
+ENV_NAMES = {
+    "CartPole-v1": False,
+    "cartpole": False,
+    "torchrl_devdagger/ContinuousCartPole-v1": True,
+    "ContinuousCartPole-v1": True,
+    "continuous_cartpole": True,
+}
+#: How pixel frames are made: gymnasium's pygame renderer + resize, or drawn from the state in torch.
+RENDERERS = ("gymnasium", "fast")
+#: What a nan/inf in the state does: stop the run, or end that episode and go on.
+NONFINITE_MODES = ("raise", "skip_episode")
+#: The evaluation protocols (presets in :data:`PROTOCOLS`).
+PROTOCOL_NAMES = ("paper", "standard")
+#: The cart-pole experts.
+EXPERT_NAMES = ("pid", "pd", "lqr")
+MAX_FRAMES = 16
+MAX_FRAME_SIZE = 1024
+
+
+@dataclasses.dataclass
+class EnvConfig(ConfigBase):
+    """The ``env`` group: the cart-pole env a run collects and is evaluated on.
+
+    Attributes:
+        name: ``CartPole-v1`` (discrete action) or ``ContinuousCartPole-v1`` (and aliases, see ``ENV_NAMES``).
+        from_pixels: the novice sees two stacked rendered frames (``"pixels"``), not the state.
+        frame_size: side of the square frames, in [8, 1024].
+        frames: frames stacked on the channel axis, in [1, 16].
+        crop: ``null`` (the whole frame), ``cart`` (the band holding the cart and pole) or ``[top, left, height, width]``.
+        renderer: ``gymnasium`` (its pygame renderer) or ``fast`` (torch, drawn from the state).
+        on_nonfinite: a nan/inf state: ``raise`` (stop, naming the step) or ``skip_episode``.
+        device: where the env runs (``null``: the CPU).
+    """
+
+    _group: ClassVar[str] = "env"
+
+    name: str = "CartPole-v1"
+    from_pixels: bool = False
+    frame_size: int = 64
+    frames: int = 2
+    crop: Any = None
+    renderer: str = "gymnasium"
+    on_nonfinite: str = "raise"
+    device: Optional[str] = None
+
+    def validate(self) -> None:
+        name = self.label
+        self.name = check_choice(name("name"), self.name, ENV_NAMES)
+        self.from_pixels = check_bool(name("from_pixels"), self.from_pixels)
+        self.frame_size = check_int(name("frame_size"), self.frame_size, minimum=8, maximum=MAX_FRAME_SIZE)
+        self.frames = check_int(name("frames"), self.frames, minimum=1, maximum=MAX_FRAMES)
+        if isinstance(self.crop, (list, tuple)):
+            self.crop = tuple(check_int(f"{name('crop')}[{i}]", v, minimum=0) for i, v in enumerate(self.crop))
+            if len(self.crop) != 4:
+                raise ValueError(f"{name('crop')}={list(self.crop)!r} is not allowed: pass [top, left, height, width], 'cart' or null.")
+        elif self.crop is not None and self.crop != "cart":
+            raise ValueError(f"{name('crop')}={self.crop!r} is not allowed: null, 'cart' or [top, left, height, width].")
+        self.renderer = check_choice(name("renderer"), self.renderer, RENDERERS)
+        if self.on_nonfinite not in NONFINITE_MODES:
+            raise ValueError(
+                f"{name('on_nonfinite')}={self.on_nonfinite!r} is not allowed: choose one of "
+                f"{', '.join(map(repr, NONFINITE_MODES))} (raise: stop the run at a nan or inf state; skip_episode: "
+                "end that episode and go on)."
+            )
+
+    @property
+    def continuous(self) -> bool:
+        """Whether the env is the continuous-force cart-pole."""
+        return ENV_NAMES[self.name]
+
+    @property
+    def input_key(self) -> str:
+        """The entry the novice reads: ``"pixels"`` for a visual run, ``"observation"`` (the state) otherwise."""
+        return "pixels" if self.from_pixels else "observation"
+
+    @property
+    def obs_shape(self) -> tuple[int, ...]:
+        """The shape of what the novice reads."""
+        return (3 * self.frames, self.frame_size, self.frame_size) if self.from_pixels else (4,)
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of :func:`~torchrl_devdagger.envs.make_cartpole_env` this group sets."""
+        kwargs: dict[str, Any] = {"from_pixels": self.from_pixels, "continuous": self.continuous}
+        if self.from_pixels:
+            kwargs.update(frame_size=self.frame_size, frames=self.frames, crop=self.crop, renderer=self.renderer)
+        kwargs["on_nonfinite"] = self.on_nonfinite
+        if self.device is not None:
+            kwargs["device"] = self.device
+        return kwargs
+
+
+@dataclasses.dataclass
+class ExpertConfig(ConfigBase):
+    """The ``expert`` group.
+
+    Attributes:
+        name: ``pid`` (the paper's), ``pd`` or ``lqr``.
+        timeout_s: seconds one expert call may take (> 0) before it counts as failed; ``null``: no limit.
+        retries: attempts after a failed call (then querying stops and the labels so far are kept).
+    """
+
+    _group: ClassVar[str] = "expert"
+
+    name: str = "pid"
+    timeout_s: Optional[float] = None
+    retries: int = 0
+
+    def validate(self) -> None:
+        self.name = check_choice(self.label("name"), self.name, EXPERT_NAMES)
+        if self.timeout_s is not None:
+            try:
+                self.timeout_s = check_positive(self.label("timeout_s"), self.timeout_s)
+            except ValueError as error:
+                raise ValueError(f"{error} Use null for no timeout.") from None
+        self.retries = check_int(self.label("retries"), self.retries, minimum=0)
+
+
+@dataclasses.dataclass
+class ProtocolConfig(ConfigBase):
+    """The ``protocol`` group: how a run trains and is evaluated (presets: :data:`PROTOCOLS`).
+
+    Attributes:
+        name: the protocol's name.
+        max_steps: episode cap, training and evaluation.
+        eval_random_action_prob: evaluation noise (a uniform random action replaces the policy's this often).
+        eval_episodes: evaluation episodes per trained novice.
+        train_frames: collection steps of a DAgger run.
+        bc_demo_steps: expert steps a state-based behaviour-cloning run learns from.
+        visual_bc_demo_steps: expert steps a visual behaviour-cloning run learns from.
+    """
+
+    _group: ClassVar[str] = "protocol"
+
+    name: str = "standard"
+    max_steps: int = 500
+    eval_random_action_prob: float = 0.0
+    eval_episodes: int = 20
+    train_frames: int = 1000
+    bc_demo_steps: int = 500
+    visual_bc_demo_steps: int = 1000
+
+    def validate(self) -> None:
+        name = self.label
+        self.name = check_choice(name("name"), self.name, PROTOCOL_NAMES)
+        self.max_steps = check_int(name("max_steps"), self.max_steps, minimum=1)
+        self.eval_random_action_prob = check_probability(name("eval_random_action_prob"), self.eval_random_action_prob)
+        self.eval_episodes = check_int(name("eval_episodes"), self.eval_episodes, minimum=1)
+        self.train_frames = check_int(name("train_frames"), self.train_frames, minimum=1)
+        self.bc_demo_steps = check_int(name("bc_demo_steps"), self.bc_demo_steps, minimum=1)
+        self.visual_bc_demo_steps = check_int(name("visual_bc_demo_steps"), self.visual_bc_demo_steps, minimum=1)
+
+
+#: The two protocols (``protocol=paper`` or ``protocol=standard`` on a recipe's command line).
+PROTOCOLS = {
+    # the paper's Table 1: 100-step episodes, 10 x 100 training steps, evaluation noise 0.2, 10 trials a seed
+    "paper": ProtocolConfig("paper", max_steps=100, eval_random_action_prob=0.2, eval_episodes=10,
+                            train_frames=1000, bc_demo_steps=200, visual_bc_demo_steps=1000),
+    # CartPole-v1 as shipped: 500-step episodes, no noise, 20 evaluation episodes
+    "standard": ProtocolConfig("standard", max_steps=500, eval_random_action_prob=0.0, eval_episodes=20,
+                               train_frames=1000, bc_demo_steps=500, visual_bc_demo_steps=1000),
+}

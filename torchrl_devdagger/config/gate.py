@@ -1,0 +1,188 @@
+"""The ``gate`` group: the decision rule that says where the expert labels (and drives), one config per gate."""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, ClassVar, Optional
+
+from torchrl_devdagger._validation import check_choice, check_int, check_positive, check_probability
+from torchrl_devdagger.config._base import ConfigBase, as_group
+
+__all__ = [
+    "GATE_NAMES",
+    "GATE_STDS",
+    "GATE_PRIORS",
+    "FLEET_GATES",
+    "GateConfig",
+    "UncertaintyGateConfig",
+    "QuantileGateConfig",
+    "RandomGateConfig",
+    "BetaMixtureGateConfig",
+    "AlwaysGateConfig",
+    "NeverGateConfig",
+    "gate_config",
+]
+
+GATE_STDS = ("predictive", "latent")
+GATE_PRIORS = ("total", "latent", None)
+#: Gates with a std and a threshold, which a fleet budget can rank by.
+FLEET_GATES = ("uncertainty", "quantile")
+MAX_GATE_WINDOW = 1_000_000  # the quantile gate's history is allocated in full
+
+
+@dataclasses.dataclass
+class GateConfig(ConfigBase):
+    """Fields every gate has.
+
+    Attributes:
+        name: the gate (see ``GATE_NAMES``).
+        warmup_steps: the expert drives and labels the first steps (counted apart as forced labels).
+        fleet_budget: with several envs, at most this many queries per collection step (highest std /
+            threshold first; ``uncertainty`` and ``quantile`` only); ``null``: no budget.
+    """
+
+    _group: ClassVar[str] = "gate"
+
+    name: str = "uncertainty"
+    warmup_steps: int = 0
+    fleet_budget: Optional[int] = None
+
+    def validate(self) -> None:
+        self.name = check_choice(self.label("name"), self.name, GATE_NAMES)
+        self.warmup_steps = check_int(self.label("warmup_steps"), self.warmup_steps, minimum=0)
+        if self.fleet_budget is not None:
+            if self.name not in FLEET_GATES:
+                raise ValueError(
+                    f"gate.fleet_budget={self.fleet_budget!r} is not allowed with gate.name={self.name!r}: a fleet budget "
+                    f"ranks the uncertain envs by std / threshold, which only the {' and '.join(FLEET_GATES)} gates "
+                    "have; set gate.fleet_budget=null."
+                )
+            self.fleet_budget = check_int(self.label("fleet_budget"), self.fleet_budget, minimum=1)
+
+    def gate_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of the gate class (the shared fields excluded)."""
+        shared = {f.name for f in dataclasses.fields(GateConfig)}
+        return {k: v for k, v in dataclasses.asdict(self).items() if k not in shared}
+
+
+@dataclasses.dataclass
+class UncertaintyGateConfig(GateConfig):
+    """DevDAgger's rule: query iff the std exceeds ``alpha`` times a prior std.
+
+    Attributes:
+        alpha: threshold multiplier, > 0 (the paper's: 0.7).
+        std: ``predictive`` (the paper's: std of the likelihood) or ``latent`` (noise-free std of f).
+        prior: ``total`` (``sqrt(outputscale + noise)``) or ``latent`` (``sqrt(outputscale)``); ``null``:
+            total for the predictive std, latent for the latent one.
+    """
+
+    name: str = "uncertainty"
+    alpha: float = 0.7
+    std: str = "predictive"
+    prior: Optional[str] = None
+
+    def validate(self) -> None:
+        super().validate()
+        self.alpha = check_positive(self.label("alpha"), self.alpha)
+        self.std = check_choice(self.label("std"), self.std, GATE_STDS)
+        self.prior = check_choice(self.label("prior"), self.prior, GATE_PRIORS)
+
+
+@dataclasses.dataclass
+class QuantileGateConfig(GateConfig):
+    """ThriftyDAgger-style budget: query iff the std is in the top ``rate`` of the last ``window`` steps' stds.
+
+    Attributes:
+        rate: target query rate in (0, 1].
+        std: ``predictive`` (``"scale"``) or ``latent`` (``"latent_scale"``).
+        window: gate calls in the running quantile's history.
+        min_history: query every step until this many stds have been seen (at most ``window``).
+    """
+
+    name: str = "quantile"
+    rate: float = 0.03
+    std: str = "predictive"
+    window: int = 200
+    min_history: int = 10
+
+    def validate(self) -> None:
+        super().validate()
+        self.rate = check_probability(self.label("rate"), self.rate)
+        if self.rate == 0:
+            raise ValueError("gate.rate=0 is not allowed: it must be in (0, 1] (gate=never never asks).")
+        self.std = check_choice(self.label("std"), self.std, GATE_STDS)
+        self.window = check_int(self.label("window"), self.window, minimum=1, maximum=MAX_GATE_WINDOW)
+        self.min_history = check_int(self.label("min_history"), self.min_history, minimum=1)
+        if self.min_history > self.window:
+            raise ValueError(
+                f"gate.min_history={self.min_history!r} is not allowed: it must be <= gate.window={self.window!r} "
+                "(the history holds at least one value per call)."
+            )
+
+
+@dataclasses.dataclass
+class RandomGateConfig(GateConfig):
+    """Control: query (and let the expert act) at random.
+
+    Attributes:
+        rate: query probability per step, in [0, 1] (set it to another gate's measured rate to compare).
+    """
+
+    name: str = "random"
+    rate: float = 0.03
+
+    def validate(self) -> None:
+        super().validate()
+        self.rate = check_probability(self.label("rate"), self.rate)
+
+
+@dataclasses.dataclass
+class BetaMixtureGateConfig(GateConfig):
+    """Vanilla DAgger: the expert labels every visited state and acts with probability ``gamma**i``.
+
+    Attributes:
+        gamma: decay in (0, 1] (the paper's Table 1: 0.995 and 0.999).
+    """
+
+    name: str = "beta_mixture"
+    gamma: float = 0.995
+
+    def validate(self) -> None:
+        super().validate()
+        self.gamma = check_probability(self.label("gamma"), self.gamma)
+        if self.gamma == 0:
+            raise ValueError("gate.gamma=0 is not allowed: it must be in (0, 1].")
+
+
+@dataclasses.dataclass
+class AlwaysGateConfig(GateConfig):
+    """Expert demonstrations (behaviour cloning): the expert labels and acts at every step."""
+
+    name: str = "always"
+
+
+@dataclasses.dataclass
+class NeverGateConfig(GateConfig):
+    """The novice alone: no labels, no takeover."""
+
+    name: str = "never"
+
+
+_GATES: dict[str, type[GateConfig]] = {
+    "uncertainty": UncertaintyGateConfig,
+    "always": AlwaysGateConfig,
+    "never": NeverGateConfig,
+    "beta_mixture": BetaMixtureGateConfig,
+    "random": RandomGateConfig,
+    "quantile": QuantileGateConfig,
+}
+#: The gates a recipe takes (``gate.name``).
+GATE_NAMES = tuple(_GATES)
+
+
+def gate_config(cfg: Any = None) -> GateConfig:
+    """The typed config of the gate ``cfg["name"]`` names (default ``uncertainty``), from a mapping."""
+    if isinstance(cfg, GateConfig):
+        return cfg
+    data = as_group("gate", cfg)
+    name = check_choice("gate.name", data.get("name", "uncertainty"), GATE_NAMES)
+    return _GATES[name].from_dict(data)

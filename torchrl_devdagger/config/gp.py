@@ -1,0 +1,151 @@
+"""Options of the exact-GP novice, :class:`~torchrl_devdagger.modules.GPPolicy`: one default and one check each."""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, ClassVar, List, Optional
+
+from torchrl_devdagger._validation import check_bool, check_choice, check_int, check_positive
+from torchrl_devdagger.config._base import ConfigBase, check_numbers
+
+__all__ = ["GPConfig", "ACTION_MAPPINGS", "GP_MEANS", "GP_OBJECTIVES", "INPUT_NORMALIZATIONS", "LENGTHSCALE_PRIORS"]
+
+ACTION_MAPPINGS = ("identity", "discrete")
+GP_MEANS = ("constant", "linear")
+GP_OBJECTIVES = ("fast", "gpytorch")
+INPUT_NORMALIZATIONS = ("data", "none")
+LENGTHSCALE_PRIORS = ("default", None)
+
+
+@dataclasses.dataclass
+class GPConfig(ConfigBase):
+    """Options of :class:`~torchrl_devdagger.modules.GPPolicy` (``GPPolicy(..., config=GPConfig(...))`` or keywords).
+
+    Attributes:
+        action_mapping: ``identity`` (``action = loc``) or ``discrete`` (``action = loc > 0``).
+        mean: GP prior mean, ``constant`` or ``linear``.
+        mean_bias: with ``mean=linear``, whether the mean has a learned offset (``false``: through the origin).
+        capacity: the most training points (the buffers are allocated in full).
+        input_normalization: ``data`` (features standardized at fit time) or ``none`` (features as they are).
+        target_scale: ``null`` (targets standardized at fit time) or a fixed target unit > 0.
+        initial_noise: noise variance before the first fit (standardized units).
+        initial_outputscale: outputscale before the first fit.
+        initial_lengthscale: lengthscale(s) before the first fit (one, or one per input dim); ``null``: the prior's median.
+        noise_lower_bound: lower bound of the noise variance (standardized units).
+        lengthscale_prior: ``default`` (log-normal around ``sqrt(input_dim)``) or ``null`` (none).
+        lengthscale_lower_bound: lower bound of the lengthscales (standardized input units).
+        lengthscale_upper_bound: upper bound of the lengthscales, ``null`` for none.
+        fit_iterations: L-BFGS iterations of the first fit.
+        warm_fit_iterations: L-BFGS iterations of each later (warm-started) fit.
+        fit_tolerance_grad: L-BFGS gradient tolerance.
+        fit_tolerance_change: L-BFGS tolerance on loss and parameter changes.
+        adam_iterations: steps of the Adam fallback.
+        adam_lr: learning rate of the Adam fallback.
+        jitter_levels: escalating Cholesky jitters, each tried only if the previous failed.
+        objective: ``fast`` (exact MLL with an analytic gradient) or ``gpytorch`` (GPyTorch's ``ExactMarginalLogLikelihood``).
+        check_finite: refuse non-finite inputs.
+        feature_batch_size: batch size for encoding the training set with a feature module.
+        fit_subset: ``null`` (fit on every point) or the size (>= 16) of the random subset whose exact MLL a fit maximizes.
+        max_exact_points: ``null`` (always exact) or the most points of the exact GP; above, a sparse SGPR GP.
+        inducing_points: inducing inputs of the sparse GP (at most ``max_exact_points``).
+
+    Examples:
+        >>> GPConfig(mean="linear").warm_fit_iterations
+        5
+        >>> GPConfig(capacity=0)
+        Traceback (most recent call last):
+        ...
+        ValueError: GPPolicy(capacity)=0 is not allowed: it must be an integer >= 1.
+    """
+
+    _group: ClassVar[str] = "GPPolicy"
+
+    action_mapping: str = "identity"
+    mean: str = "constant"
+    mean_bias: bool = True
+    capacity: int = 5000
+    input_normalization: str = "data"
+    target_scale: Optional[float] = None
+    initial_noise: float = 1e-2
+    initial_outputscale: float = 1.0
+    initial_lengthscale: Any = None
+    noise_lower_bound: float = 1e-4
+    lengthscale_prior: Optional[str] = "default"
+    lengthscale_lower_bound: float = 1e-3
+    lengthscale_upper_bound: Optional[float] = None
+    fit_iterations: int = 100
+    warm_fit_iterations: int = 5
+    fit_tolerance_grad: float = 1e-5
+    fit_tolerance_change: float = 1e-7
+    adam_iterations: int = 150
+    adam_lr: float = 0.05
+    jitter_levels: List[float] = dataclasses.field(default_factory=lambda: [1e-8, 1e-6, 1e-4])
+    objective: str = "fast"
+    check_finite: bool = True
+    feature_batch_size: int = 1024
+    fit_subset: Optional[int] = None
+    max_exact_points: Optional[int] = None
+    inducing_points: int = 512
+
+    @classmethod
+    def label(cls, name: str) -> str:
+        return f"{cls._group}({name})" if cls._group == "GPPolicy" else super().label(name)
+
+    def validate(self) -> None:
+        name = self.label
+        self.action_mapping = check_choice(name("action_mapping"), self.action_mapping, ACTION_MAPPINGS)
+        self.mean = check_choice(name("mean"), self.mean, GP_MEANS)
+        self.mean_bias = check_bool(name("mean_bias"), self.mean_bias)
+        self.capacity = check_int(name("capacity"), self.capacity, minimum=1)
+        self.input_normalization = check_choice(name("input_normalization"), self.input_normalization, INPUT_NORMALIZATIONS)
+        if self.target_scale is not None:
+            self.target_scale = check_positive(name("target_scale"), self.target_scale)
+        self.initial_noise = check_positive(name("initial_noise"), self.initial_noise)
+        self.initial_outputscale = check_positive(name("initial_outputscale"), self.initial_outputscale)
+        if self.initial_lengthscale is not None:
+            self.initial_lengthscale = check_numbers(name("initial_lengthscale"), self.initial_lengthscale)
+        self.noise_lower_bound = check_positive(name("noise_lower_bound"), self.noise_lower_bound)
+        if self.lengthscale_prior == "none":  # the YAML spelling of "no prior"
+            self.lengthscale_prior = None
+        self.lengthscale_prior = check_choice(name("lengthscale_prior"), self.lengthscale_prior, LENGTHSCALE_PRIORS)
+        self.lengthscale_lower_bound = check_positive(name("lengthscale_lower_bound"), self.lengthscale_lower_bound)
+        if self.lengthscale_upper_bound is not None:
+            self.lengthscale_upper_bound = check_positive(name("lengthscale_upper_bound"), self.lengthscale_upper_bound)
+            if not self.lengthscale_upper_bound > self.lengthscale_lower_bound:
+                raise ValueError(
+                    f"{name('lengthscale_upper_bound')}={self.lengthscale_upper_bound!r} is not allowed: it must exceed "
+                    f"{name('lengthscale_lower_bound')}={self.lengthscale_lower_bound!r} (or be null for none)."
+                )
+        if self.initial_lengthscale is not None:
+            upper = math.inf if self.lengthscale_upper_bound is None else self.lengthscale_upper_bound
+            if not all(self.lengthscale_lower_bound <= v <= upper for v in self.initial_lengthscale):
+                raise ValueError(
+                    f"{name('initial_lengthscale')}={self.initial_lengthscale!r}: the initial lengthscales must lie "
+                    f"between lengthscale_lower_bound={self.lengthscale_lower_bound!r} and lengthscale_upper_bound="
+                    f"{self.lengthscale_upper_bound!r}: move them inside, or widen the bounds."
+                )
+        self.fit_iterations = check_int(name("fit_iterations"), self.fit_iterations, minimum=1)
+        self.warm_fit_iterations = check_int(name("warm_fit_iterations"), self.warm_fit_iterations, minimum=1)
+        self.fit_tolerance_grad = check_positive(name("fit_tolerance_grad"), self.fit_tolerance_grad)
+        self.fit_tolerance_change = check_positive(name("fit_tolerance_change"), self.fit_tolerance_change)
+        self.adam_iterations = check_int(name("adam_iterations"), self.adam_iterations, minimum=1)
+        self.adam_lr = check_positive(name("adam_lr"), self.adam_lr)
+        if isinstance(self.jitter_levels, (str, bytes)) or not hasattr(self.jitter_levels, "__iter__"):
+            raise ValueError(f"{name('jitter_levels')}={self.jitter_levels!r} is not allowed: pass a list of jitters, e.g. [1e-8, 1e-6, 1e-4].")
+        if not list(self.jitter_levels):
+            raise ValueError(f"{name('jitter_levels')}=[] is not allowed: give at least one jitter level, e.g. [1e-8, 1e-6, 1e-4].")
+        self.jitter_levels = check_numbers(name("jitter_levels"), list(self.jitter_levels))
+        self.objective = check_choice(name("objective"), self.objective, GP_OBJECTIVES)
+        self.check_finite = check_bool(name("check_finite"), self.check_finite)
+        self.feature_batch_size = check_int(name("feature_batch_size"), self.feature_batch_size, minimum=1)
+        if self.fit_subset is not None:
+            self.fit_subset = check_int(name("fit_subset"), self.fit_subset, minimum=16)
+        if self.max_exact_points is not None:
+            self.max_exact_points = check_int(name("max_exact_points"), self.max_exact_points, minimum=1)
+        self.inducing_points = check_int(name("inducing_points"), self.inducing_points, minimum=1)
+        if self.max_exact_points is not None and self.inducing_points > self.max_exact_points:
+            raise ValueError(
+                f"{name('inducing_points')}={self.inducing_points} is not allowed with {name('max_exact_points')}="
+                f"{self.max_exact_points}: inducing_points must not exceed max_exact_points (the sparse GP is used only "
+                "for more points than max_exact_points, and its inducing inputs are chosen among the training inputs)."
+            )

@@ -1,0 +1,205 @@
+"""The ``novice`` and ``encoder`` groups: the learner DAgger refits, and the CNN of a visual novice."""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, ClassVar, Dict, List
+
+from torchrl_devdagger._validation import check_bool, check_choice, check_int, check_positive
+from torchrl_devdagger.config._base import ConfigBase, as_group, check_non_negative
+from torchrl_devdagger.config.deep_kernel import DeepKernelFit
+from torchrl_devdagger.config.gp import GPConfig
+
+__all__ = [
+    "ENCODER_ARCHITECTURES",
+    "FEATURES",
+    "NOVICE_KINDS",
+    "TRAIN_FEATURE_SCHEDULES",
+    "EncoderConfig",
+    "EnsembleNoviceConfig",
+    "GPNoviceConfig",
+    "MLPNoviceConfig",
+    "novice_config",
+]
+
+#: Named feature steps of the cart-pole state ``[x, x_dot, theta, theta_dot]``: (indices, scales).
+FEATURES = {
+    "paper": ([2, 3], [100.0, 10.0]),  # the authors' code: theta * 100, theta_dot * 10
+    "state": ([0, 1, 2, 3], [1.0, 1.0, 100.0, 10.0]),  # the full state, angles scaled as above
+}
+NOVICE_KINDS = ("gp", "mlp", "ensemble")
+ENCODER_ARCHITECTURES = ("plain", "spectral_residual")
+#: When a visual GP novice retrains its encoder: every refit, never, or when the dataset has grown.
+TRAIN_FEATURE_SCHEDULES = ("never", "always", "growth")
+MAX_GP_CAPACITY = 1_000_000  # the GP's buffers are allocated in full at construction
+MAX_LAYER_WIDTH = 4096
+MAX_MEMBERS = 100
+MAX_ENCODER_WIDTH = 1024  # encoder.latent_dim and encoder.channels
+
+
+def _layers(name: str, value: Any) -> List[int]:
+    if not isinstance(value, (list, tuple)):
+        raise ValueError(f"{name}={value!r} is not allowed: pass a list of layer sizes, e.g. [64, 64].")
+    return [check_int(f"{name}[{i}]", v, minimum=1, maximum=MAX_LAYER_WIDTH) for i, v in enumerate(value)]
+
+
+@dataclasses.dataclass
+class GPNoviceConfig(GPConfig):
+    """``novice.kind=gp``: a :class:`~torchrl_devdagger.modules.GPPolicy` (every :class:`GPConfig` field) and how it learns.
+
+    Attributes:
+        kind: ``gp``.
+        features: the state feature step (``paper``: theta*100, theta_dot*10; ``state``: all four).
+        mirror: also condition on ``(-x, -u)`` for each label (cart-pole's odd symmetry; no extra query).
+        condition_online: condition on each label the moment it is taken (hyperparameters refit per batch).
+        pixels: overrides of the fields above for a visual novice (``env.from_pixels=true``).
+
+    ``action_mapping`` follows the env (``discrete`` for ``CartPole-v1``, ``identity`` for the continuous one).
+    """
+
+    _group: ClassVar[str] = "novice"
+
+    kind: str = "gp"
+    features: str = "paper"
+    mirror: bool = False
+    condition_online: bool = True
+    pixels: Dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def validate(self) -> None:
+        super().validate()
+        self.kind = check_choice(self.label("kind"), self.kind, ("gp",))
+        self.features = check_choice(self.label("features"), self.features, FEATURES)
+        self.mirror = check_bool(self.label("mirror"), self.mirror)
+        self.condition_online = check_bool(self.label("condition_online"), self.condition_online)
+        self.capacity = check_int(self.label("capacity"), self.capacity, minimum=1, maximum=MAX_GP_CAPACITY)
+        self.inducing_points = check_int(self.label("inducing_points"), self.inducing_points, minimum=1, maximum=MAX_GP_CAPACITY)
+        pixels = as_group("novice.pixels", self.pixels)
+        unknown = sorted(set(pixels) - set(self.field_names()) - {"pixels", "kind"})
+        if unknown or "pixels" in pixels or "kind" in pixels:
+            raise ValueError(f"novice.pixels: unknown field(s) {unknown or ['pixels']}; it overrides the novice's fields.")
+        self.pixels = pixels
+
+    def for_pixels(self) -> "GPNoviceConfig":
+        """This config with the ``pixels`` overrides applied (what a visual novice uses)."""
+        overrides = dict(self.pixels)
+        if not overrides:
+            return dataclasses.replace(self, pixels={})
+        try:
+            return dataclasses.replace(self, pixels={}, **overrides)
+        except ValueError as err:
+            raise ValueError(str(err).replace("novice.", "novice.pixels.", 1)) from None
+
+    def gp_options(self) -> GPConfig:
+        """The :class:`GPConfig` part, for ``GPPolicy(config=...)``."""
+        return GPConfig(**{k: getattr(self, k) for k in GPConfig.field_names()})
+
+
+@dataclasses.dataclass
+class MLPNoviceConfig(ConfigBase):
+    """``novice.kind=mlp``: a plain MLP trained by TorchRL's ``BCLoss`` (MSE on the expert's command).
+
+    Attributes:
+        kind: ``mlp``.
+        features: the state feature step (see ``FEATURES``).
+        num_cells: hidden layer sizes.
+        epochs: full-batch Adam steps per refit.
+        lr: Adam learning rate.
+    """
+
+    _group: ClassVar[str] = "novice"
+
+    kind: str = "mlp"
+    features: str = "paper"
+    num_cells: List[int] = dataclasses.field(default_factory=lambda: [64, 64])
+    epochs: int = 300
+    lr: float = 3e-3
+
+    def validate(self) -> None:
+        self.kind = check_choice(self.label("kind"), self.kind, ("mlp",))
+        self.features = check_choice(self.label("features"), self.features, FEATURES)
+        self.num_cells = _layers(self.label("num_cells"), self.num_cells)
+        self.epochs = check_int(self.label("epochs"), self.epochs, minimum=1)
+        self.lr = check_positive(self.label("lr"), self.lr)
+
+
+@dataclasses.dataclass
+class EnsembleNoviceConfig(MLPNoviceConfig):
+    """``novice.kind=ensemble``: EnsembleDAgger-style MLPs on bootstrap resamples (mean acts, spread is the std).
+
+    Attributes:
+        members: MLPs, >= 2.
+        mirror: also train on ``(-x, -u)`` for each label.
+    """
+
+    kind: str = "ensemble"
+    num_cells: List[int] = dataclasses.field(default_factory=lambda: [32, 32])
+    epochs: int = 200
+    members: int = 5
+    mirror: bool = False
+
+    def validate(self) -> None:
+        self.kind = check_choice(self.label("kind"), self.kind, ("ensemble",))
+        self.features = check_choice(self.label("features"), self.features, FEATURES)
+        self.num_cells = _layers(self.label("num_cells"), self.num_cells)
+        self.epochs = check_int(self.label("epochs"), self.epochs, minimum=1)
+        self.lr = check_positive(self.label("lr"), self.lr)
+        self.members = check_int(self.label("members"), self.members, minimum=2, maximum=MAX_MEMBERS)
+        self.mirror = check_bool(self.label("mirror"), self.mirror)
+
+
+_NOVICES: dict[str, type[ConfigBase]] = {"gp": GPNoviceConfig, "mlp": MLPNoviceConfig, "ensemble": EnsembleNoviceConfig}
+
+
+def novice_config(cfg: Any = None) -> GPNoviceConfig | MLPNoviceConfig | EnsembleNoviceConfig:
+    """The typed config of the novice ``cfg["kind"]`` names (default ``gp``), from a mapping."""
+    if isinstance(cfg, tuple(_NOVICES.values())):
+        return cfg
+    data = as_group("novice", cfg)
+    kind = check_choice("novice.kind", data.get("kind", "gp"), NOVICE_KINDS)
+    return _NOVICES[kind].from_dict(data)
+
+
+@dataclasses.dataclass
+class EncoderConfig(DeepKernelFit):
+    """The ``encoder`` group: the CNN of a visual novice (every :class:`DeepKernelFit` field: how it is trained).
+
+    Attributes:
+        architecture: ``plain`` (the paper's CNN) or ``spectral_residual`` (distance-preserving, DUE/SNGP style).
+        latent_dim: size of the latent, the GP's input.
+        blocks: conv blocks (each halves the resolution).
+        channels: channels of each conv block.
+        train_feature: ``growth`` (retrain when the dataset grew by ``feature_growth``), ``always`` or ``never``.
+        feature_growth: dataset growth between encoder fits, > 1.
+        state_weight: > 0: an auxiliary head regresses the simulator's state (theta*100, theta_dot*10); 0: none.
+        ssl_weight: > 0: a temporal contrastive loss on consecutive frame stacks; 0: none.
+    """
+
+    _group: ClassVar[str] = "encoder"
+
+    architecture: str = "plain"
+    latent_dim: int = 4
+    blocks: int = 4
+    channels: int = 6
+    train_feature: str = "growth"
+    feature_growth: float = 1.5
+    state_weight: float = 0.0
+    ssl_weight: float = 0.0
+
+    @classmethod
+    def label(cls, name: str) -> str:
+        return f"encoder.{name}"
+
+    def validate(self) -> None:
+        super().validate()
+        self.architecture = check_choice(self.label("architecture"), self.architecture, ENCODER_ARCHITECTURES)
+        self.latent_dim = check_int(self.label("latent_dim"), self.latent_dim, minimum=1, maximum=MAX_ENCODER_WIDTH)
+        self.blocks = check_int(self.label("blocks"), self.blocks, minimum=1)
+        self.channels = check_int(self.label("channels"), self.channels, minimum=1, maximum=MAX_ENCODER_WIDTH)
+        self.train_feature = check_choice(self.label("train_feature"), self.train_feature, TRAIN_FEATURE_SCHEDULES)
+        growth = self.feature_growth
+        if isinstance(growth, bool) or not isinstance(growth, (int, float)) or not growth > 1 or growth == float("inf"):
+            raise ValueError(
+                f"encoder.feature_growth={growth!r} is not allowed: it must be a finite number > 1 (the dataset growth "
+                "between encoder fits)."
+            )
+        self.feature_growth = float(growth)
+        check_non_negative(self.label("state_weight"), self.state_weight, "0 switches the auxiliary state head off")

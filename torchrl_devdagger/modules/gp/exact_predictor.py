@@ -1,0 +1,290 @@
+"""Plain-torch exact GP posterior with everything that does not depend on the test input precomputed.
+
+GPyTorch's prediction caches are not used on the hot path: they go stale silently when
+hyperparameters or a feature extractor change in eval mode (GPyTorch issue #1556) and
+above ``max_cholesky_size`` (800 points by default) its ``fast_pred_var`` variance is
+LOVE, an approximation. :class:`ExactGPPredictor` instead takes the *fitted*
+hyperparameters and the training set once, and answers queries with
+
+* the mean ``m(x) + k(x)^T alpha`` with ``alpha = (K + s2 I)^{-1} (y - m(X))``, ``O(n d)``;
+* the exact latent variance ``k(x, x) - ||L^{-1} k(x)||^2`` with ``L`` the Cholesky
+  factor of ``K + s2 I`` (one triangular solve, ``O(n^2)``, reading half of ``L``).
+
+Input standardization, lengthscales, target standardization and the outputscale are
+folded into the cached tensors so that a query is a handful of fused kernels.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from linear_operator.utils.cholesky import psd_safe_cholesky
+
+from torchrl_devdagger.modules.gp.predictor_base import PredictorBase
+
+__all__ = ["ExactGPPredictor"]
+#: spare rows of the per-point caches when append() reallocates them: max(_MIN_SPARE, n // _SPARE_FRACTION)
+_MIN_SPARE = 16
+_SPARE_FRACTION = 32
+_GROW_BLOCK = 256  # rows per block when the factor is copied into a larger buffer
+
+
+class ExactGPPredictor(PredictorBase):
+    """Cached exact posterior of ``m`` independent GPs with RBF-ARD kernels, in output units.
+
+    All arguments are float64 tensors. ``train_features`` are the GP inputs *before*
+    standardization (the output of the feature step), ``train_targets`` the targets in
+    output units; the standardization statistics are those fixed at fit time.
+    :meth:`append` adds points with the same hyperparameters; the per-point caches then hold
+    ``capacity >= n`` rows (the extra rows are padding that does not change any result) and
+    :meth:`factor` returns the Cholesky factor of the ``n`` points.
+
+    Args:
+        train_features (Tensor): ``[n, d]`` (``n`` may be 0: the predictor then returns the prior).
+        train_targets (Tensor): ``[n, m]``.
+        input_mean, input_std (Tensor): ``[d]`` feature standardization statistics.
+        target_mean, target_std (Tensor): ``[m]`` target standardization statistics.
+        lengthscale (Tensor): ``[m, d]`` lengthscales in standardized input units.
+        outputscale (Tensor): ``[m]`` signal variances in standardized target units.
+        noise (Tensor): ``[m]`` likelihood noise variances in standardized target units.
+        constant (Tensor, optional): ``[m]`` constant mean (standardized units).
+        weights (Tensor, optional): ``[m, d]`` linear-mean weights (standardized units).
+        bias (Tensor, optional): ``[m]`` linear-mean bias (standardized units).
+        jitter (float, optional): initial jitter for :func:`psd_safe_cholesky` if the plain
+            Cholesky factorization fails (it is not added otherwise, as in GPyTorch).
+        chunk_size (int): number of test points processed at once (bounds memory to
+            ``m * n * chunk_size``).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_devdagger.modules import ExactGPPredictor
+        >>> f64 = dict(dtype=torch.float64)
+        >>> X, Y = torch.randn(20, 2, **f64), torch.randn(20, 1, **f64)
+        >>> pred = ExactGPPredictor(X, Y, input_mean=torch.zeros(2, **f64), input_std=torch.ones(2, **f64),
+        ...     target_mean=torch.zeros(1, **f64), target_std=torch.ones(1, **f64),
+        ...     lengthscale=torch.ones(1, 2, **f64), outputscale=torch.ones(1, **f64),
+        ...     noise=torch.full((1,), 1e-2, **f64), constant=torch.zeros(1, **f64))
+        >>> loc, scale, latent_scale = pred(torch.zeros(5, 2, **f64))
+        >>> loc.shape, bool((scale > latent_scale).all())
+        (torch.Size([5, 1]), True)
+    """
+
+    def __init__(
+        self,
+        train_features: torch.Tensor,
+        train_targets: torch.Tensor,
+        *,
+        input_mean: torch.Tensor,
+        input_std: torch.Tensor,
+        target_mean: torch.Tensor,
+        target_std: torch.Tensor,
+        lengthscale: torch.Tensor,
+        outputscale: torch.Tensor,
+        noise: torch.Tensor,
+        constant: torch.Tensor | None = None,
+        weights: torch.Tensor | None = None,
+        bias: torch.Tensor | None = None,
+        jitter: float | None = None,
+        chunk_size: int = 2048,
+    ) -> None:
+        dt = torch.float64
+        F = train_features.to(dt)
+        n, d = F.shape
+        m = lengthscale.shape[0]
+        self.n, self.d, self.m = n, d, m
+        self.chunk_size = int(chunk_size)
+        inv_scale, shift = self._fold(
+            F.device, input_mean=input_mean, input_std=input_std, target_mean=target_mean, target_std=target_std,
+            lengthscale=lengthscale, outputscale=outputscale, noise=noise, constant=constant, weights=weights, bias=bias,
+        )
+        outputscale, noise, target_std = self.outputscale, self.noise, self._stats[3]
+
+        if n == 0:
+            self.A = None
+            self.capacity = 0
+            return
+
+        A = F.unsqueeze(0) * inv_scale.unsqueeze(1) - shift.unsqueeze(1)  # [m, n, d]
+        center = A.mean(1, keepdim=True)  # [m, 1, d]; centring keeps the quadratic expansion accurate
+        A = A - center
+        # batch queries use points scaled by 1/sqrt(2), so that the kernel is exp(-|a - A|^2)
+        h = math.sqrt(0.5)
+        self.A = (A * h).contiguous()
+        self.neg_shift = -(shift.unsqueeze(1) + center) * h  # [m, 1, d]
+        self.inv_scale = inv_scale.unsqueeze(1) * h  # [m, 1, d]
+        sqn = A.square().sum(-1)  # [m, n]
+        self.neg_sqn = (-0.5 * sqn).unsqueeze(-1).contiguous()  # -|A / sqrt(2)|^2, [m, n, 1]
+        # small queries use the raw features: kernel / outputscale = exp((F - f)^2 @ w + mask),
+        # w = -inv_scale^2 / 2, mask = -inf on the padding rows (0 otherwise)
+        self.F = F.clone()  # [n, d]
+        self.kernel_weight = (-0.5 * inv_scale.square()).T.contiguous()  # [d, m]
+        self.kernel_mask = F.new_zeros(n, 1)
+
+        sq = (sqn.unsqueeze(-1) + sqn.unsqueeze(-2) - 2.0 * A @ A.transpose(-1, -2)).clamp_min_(0.0)
+        sq.diagonal(dim1=-2, dim2=-1).fill_(0.0)
+        K = sq.mul_(-0.5).exp_().mul_(outputscale.view(m, 1, 1))
+        K.diagonal(dim1=-2, dim2=-1).add_(noise.view(m, 1))
+        L = psd_safe_cholesky(K, jitter=jitter)
+        del K, sq
+
+        self.scale_out = target_std * outputscale  # [m]
+        # the factor is kept divided by c = ysd * s: L_scaled^{-1} u = c L^{-1} u, whose squared norm
+        # is subtracted from ysd^2 s
+        self.L = L.div_(self.scale_out.view(m, 1, 1)).contiguous()
+        del L
+        self.capacity = n
+        r = self._residual(F, train_targets)  # [m, n], standardized residual from the mean function
+        self.z = torch.linalg.solve_triangular(self.L, r.unsqueeze(-1), upper=False).squeeze(-1)  # L^{-1} r, [m, n]
+        self._set_weights()
+
+    # ------------------------------------------------------------------ factor
+    # The per-point caches have ``capacity >= n`` rows: the lower triangle of ``L`` [m, capacity,
+    # capacity] is the scaled factor of the n points padded with the identity (the strictly upper
+    # triangle is not referenced and may be uninitialized), ``z`` and ``alpha`` are zero on the padding,
+    # and the kernel of a query against a padding row is exactly 0 (``kernel_mask``, ``neg_sqn``
+    # = -inf there). Solves therefore run on the whole contiguous buffer (torch copies a strided
+    # view of a larger buffer before a triangular solve) and give the unpadded result; appends write
+    # rows in place and reallocate only when the padding is used up.
+
+    def _set_weights(self) -> None:
+        """Caches ``alpha = L^{-T} z / c`` (output units) and the single-output views."""
+        m = self.m
+        alpha = torch.linalg.solve_triangular(self.L.mT, self.z.unsqueeze(-1), upper=True)  # [m, cap, 1]
+        self.alpha = (alpha.squeeze(-1) / self.scale_out.unsqueeze(-1)).unsqueeze(1).contiguous()  # [m, 1, cap]
+        if m == 1:
+            self.L2 = self.L[0]
+            self._alpha_row = self.alpha[0]  # [1, cap]
+            self._prior_var2_1, self._min_var2_1 = self.prior_var2.view(2, 1), self.min_var2.view(2, 1)
+        else:
+            self.L2 = None
+
+    def _grow(self, size: int) -> None:
+        """Reallocates the per-point caches with room for ``size`` points and some spare rows."""
+        m, n = self.m, self.n
+        cap = size + max(_MIN_SPARE, size // _SPARE_FRACTION)
+        old = self.L
+        L = old.new_empty(m, cap, cap)
+        # only the lower triangle is written (triangular solves never read the upper one), in blocks
+        # of rows, so that most of the memory above the diagonal is never touched
+        for i in range(0, cap, _GROW_BLOCK):
+            j = min(i + _GROW_BLOCK, cap)
+            e = min(max(i, n), j)  # rows i..e of the block hold the factor, e..j are padding
+            if e > i:
+                L[:, i:e, :e] = old[:, i:e, :e]
+                L[:, i:e, e:j] = 0.0
+            L[:, e:j, :j] = 0.0
+        L.diagonal(dim1=-2, dim2=-1)[:, n:] = 1.0
+        self.L = L
+
+        def padded(t: torch.Tensor, dim: int, fill: float) -> torch.Tensor:
+            shape = list(t.shape)
+            shape[dim] = cap
+            out = t.new_full(shape, fill)
+            out.narrow(dim, 0, n).copy_(t.narrow(dim, 0, n))
+            return out
+
+        self.A = padded(self.A, 1, 0.0)
+        self.neg_sqn = padded(self.neg_sqn, 1, -math.inf)
+        self.F = padded(self.F, 0, 0.0)
+        self.kernel_mask = padded(self.kernel_mask, 0, -math.inf)
+        self.z = padded(self.z, 1, 0.0)
+        self.capacity = cap
+
+    def factor(self) -> torch.Tensor:
+        """The scaled Cholesky factor ``L / (ysd * s)`` of the ``n`` points, ``[m, n, n]`` (a copy)."""
+        return self.L[:, : self.n, : self.n].tril()
+
+    def append(self, train_features: torch.Tensor, train_targets: torch.Tensor) -> bool:
+        """Conditions on ``k`` more training points with the same hyperparameters, in ``O(n^2 k)``.
+
+        The Cholesky factor is extended block-wise (``L21 = K21 L11^{-T}``,
+        ``L22 = chol(K22 - L21 L21^T)``) instead of being recomputed in ``O(n^3)``, the
+        forward-substitution vector ``z = L^{-1} r`` by ``z2 = L22^{-1} (r2 - L21 z1)`` and the
+        weights ``alpha = L^{-T} z`` by one back substitution; the result equals a rebuild up to
+        rounding. The new rows are written in place into spare rows of the caches, which are
+        reallocated with ``n / 32`` (at least 16) spare rows when full. Returns False, leaving the
+        predictor unchanged, when the block update is not possible (no previous data, or a non
+        positive-definite Schur complement): rebuild then.
+        """
+        if self.A is None or train_features.shape[0] == 0:
+            return self.A is not None
+        F = train_features.to(torch.float64)
+        k, m, n = F.shape[0], self.m, self.n
+        A_new = torch.addcmul(self.neg_shift, F, self.inv_scale)  # [m, k, d], same centring and 1/sqrt(2)
+        # work with the scaled factor L / c, c = ysd * s: it factors K / c^2
+        c2 = self.scale_out.view(m, 1, 1).square()
+        s = self.outputscale.view(m, 1, 1) / c2
+        diff = A_new.unsqueeze(2) - self.A.unsqueeze(1)
+        K21 = diff.square_().sum(-1).neg_().add_(self.kernel_mask.view(1, 1, -1)).exp_().mul_(s)  # [m, k, cap], 0 on padding
+        K22 = (A_new.unsqueeze(2) - A_new.unsqueeze(1)).square_().sum(-1).neg_().exp_().mul_(s)  # [m, k, k]
+        K22.diagonal(dim1=-2, dim2=-1).add_(self.noise.view(m, 1) / c2.view(m, 1))
+        L21 = torch.linalg.solve_triangular(self.L, K21.mT, upper=False).mT  # [m, k, cap], 0 on padding
+        L22, info = torch.linalg.cholesky_ex(K22.baddbmm_(L21, L21.mT, alpha=-1.0))
+        if bool((info != 0).any()):
+            return False
+        r2 = self._residual(F, train_targets).unsqueeze(-1)  # [m, k, 1]
+        z2 = torch.linalg.solve_triangular(L22, r2.baddbmm_(L21, self.z.unsqueeze(-1), alpha=-1.0), upper=False)
+        if n + k > self.capacity:
+            self._grow(n + k)
+        new = slice(n, n + k)
+        self.L[:, new, :n] = L21[..., :n]
+        self.L[:, new, new] = L22
+        self.A[:, new] = A_new
+        self.neg_sqn[:, new] = A_new.square().sum(-1, keepdim=True).neg_()
+        self.F[new] = F
+        self.kernel_mask[new] = 0.0
+        self.z[:, new] = z2.squeeze(-1)
+        self.n = n + k
+        self._set_weights()
+        return True
+
+    # ------------------------------------------------------------------ queries
+    def stacked(self, f: torch.Tensor) -> torch.Tensor:
+        """Posterior at features ``f`` ``[N, d]`` (float32 or float64; computed in float64) as one tensor.
+
+        Call under ``torch.no_grad()`` when ``f`` may require grad.
+
+        Returns:
+            ``[3, m, N]`` float64: predictive mean, predictive std ``sqrt(var_f + noise)`` and latent
+            std ``sqrt(var_f)``, in output units.
+        """
+        N = f.shape[0]
+        if N > self.chunk_size:
+            return torch.cat([self.stacked(f[i : i + self.chunk_size]) for i in range(0, N, self.chunk_size)], -1)
+        m = self.m
+        if self.A is None:
+            mean = self.mean_bias3.expand(m, 1, N).transpose(0, 1)
+            var2 = self.prior_var2.expand(2, m, N)
+        elif m == 1:  # 2-D tensors throughout, [3, N] assembled and viewed as [3, 1, N] at the end
+            if N == 1:  # the per-step query: one kernel row, one dot product, one triangular solve
+                u = torch.addmm(self.kernel_mask, (self.F - f).square_(), self.kernel_weight).exp_()  # [cap, 1]
+                v = torch.linalg.solve_triangular(self.L2, u, upper=False)  # [cap, 1]
+                q = torch.mm(v.mT, v)  # [1, 1]
+            else:
+                u = self._kernel(f)[0]  # [cap, N]
+                v = torch.linalg.solve_triangular(self.L2, u, upper=False)
+                q = torch.linalg.vecdot(v, v, dim=0)  # [N]
+            mean = torch.addmm(self.mean_bias, self._alpha_row, u)  # [1, N]
+            if self.mean_weight is not None:
+                mean = mean + (f.to(torch.float64) @ self.mean_weight).T
+            std2 = torch.sub(self._prior_var2_1, q).clamp_min_(self._min_var2_1).sqrt_()  # [2, N]
+            return torch.cat((mean, std2), 0).unsqueeze(1)
+        else:
+            u = self._kernel(f)  # [m, cap, N]
+            mean = torch.baddbmm(self.mean_bias3, self.alpha, u).transpose(0, 1)  # [1, m, N]
+            v = torch.linalg.solve_triangular(self.L, u, upper=False)  # [m, cap, N]
+            var2 = torch.sub(self.prior_var2, torch.linalg.vecdot(v, v, dim=1))  # [2, m, N]
+        if self.mean_weight is not None:
+            mean = mean + (f.to(torch.float64) @ self.mean_weight).T.unsqueeze(0)
+        std2 = var2.clamp_min(self.min_var2).sqrt_()
+        return torch.cat((mean, std2), 0)
+
+    def _kernel(self, f: torch.Tensor) -> torch.Tensor:
+        """Kernel values / outputscale between the cached rows and ``f`` ``[N, d]``: ``[m, cap, N]`` (0 on padding)."""
+        if f.shape[0] <= 4:  # direct differences: no cancellation, no large temporary
+            t = torch.matmul((self.F.unsqueeze(1) - f).square_(), self.kernel_weight)  # [cap, N, m]
+            return t.add_(self.kernel_mask.unsqueeze(-1)).exp_().permute(2, 0, 1)
+        # quadratic expansion, no [cap, N, d] temporary
+        a = torch.addcmul(self.neg_shift, f, self.inv_scale)  # [m, N, d] / sqrt(2), promoted to float64
+        t = torch.baddbmm(self.neg_sqn, self.A, a.mT, alpha=2.0)  # 2 a.A - |A|^2
+        return t.sub_(torch.linalg.vecdot(a, a).unsqueeze(1)).clamp_max_(0.0).exp_()

@@ -1,0 +1,377 @@
+"""Fitting a GP novice's hyperparameters: exact marginal likelihood (or SGPR bound), L-BFGS with Adam as fallback.
+
+:func:`fit_hyperparameters` is what :meth:`GPPolicy.fit <torchrl_devdagger.modules.GPPolicy.fit>` runs.
+A numerical failure never raises: the previous hyperparameters and statistics stay, a
+:class:`GPFitWarning` says why and the :class:`FitResult` has ``success=False``.
+"""
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import asdict, dataclass
+from typing import Any, Callable
+
+import gpytorch
+import torch
+from linear_operator.utils.errors import NotPSDError
+from torch import nn
+
+from torchrl_devdagger.modules.gp.inducing import choose_inducing_inputs
+from torchrl_devdagger.modules.gp.model import exact_marginal_log_likelihood, sgpr_collapsed_bound
+from torchrl_devdagger.modules.gp.sparse_predictor import INDUCING_JITTER
+from torchrl_devdagger.modules.gp.standardization import (
+    STATISTICS,
+    input_statistics,
+    rescale_hyperparameters,
+    target_statistics,
+)
+from torchrl_devdagger.modules.gp.training_set import short_error, training_features
+
+__all__ = [
+    "FitResult",
+    "GPFitWarning",
+    "OptimizerFailed",
+    "fit_hyperparameters",
+    "fit_subset_indices",
+    "mll_loss",
+    "optimize",
+    "restore_parameters",
+]
+
+_SUBSET_SEED = 0x5EED_5B5E7  # base seed of the fit_subset draws (combined with num_fits and n)
+_OPTIMIZERS = ("lbfgs", "adam")
+_OBJECTIVES = ("fast", "gpytorch")
+
+
+class GPFitWarning(UserWarning):
+    """Warned when an optimizer attempt of a GP fit fails (the fit never raises for that)."""
+
+
+class OptimizerFailed(RuntimeError):
+    """An optimizer attempt failed in a way that a larger jitter would not fix."""
+
+
+@dataclass
+class FitResult:
+    """Outcome of :meth:`GPPolicy.fit <torchrl_devdagger.modules.GPPolicy.fit>`.
+
+    Attributes:
+        success (bool): whether new hyperparameters were accepted (on failure the previous ones stay).
+        loss (float): final negative MLL per data point (summed over outputs, prior terms included; for a
+            sparse GP the negative SGPR bound); ``nan`` on failure.
+        iterations (int): optimizer iterations of the accepted attempt (0 on failure).
+        evaluations (int): objective evaluations over all attempts.
+        seconds (float): wall-clock time of the whole call.
+        message (str): what happened, including every failed attempt.
+        optimizer (str or None): ``"lbfgs"`` or ``"adam"`` for the accepted attempt.
+        jitter (float or None): Cholesky jitter of the accepted attempt.
+        n_data (int): number of training points.
+        converged (bool): whether L-BFGS stopped on its tolerances before its iteration limit.
+        subset_size (int or None): points whose MLL was maximized (``fit_subset``), None for all.
+    """
+
+    success: bool
+    loss: float
+    iterations: int
+    evaluations: int
+    seconds: float
+    message: str
+    optimizer: str | None
+    jitter: float | None
+    n_data: int
+    converged: bool = False
+    subset_size: int | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The result as a plain dict."""
+        return asdict(self)
+
+
+def fit_subset_indices(policy, n: int | None = None) -> torch.Tensor | None:
+    """The training rows the next fit maximizes the MLL of (``fit_subset``), or None for all.
+
+    Sorted ``[fit_subset]`` indices into the first ``n`` (default ``n_data``) rows, drawn without
+    replacement by a generator seeded from a fixed seed, ``num_fits`` and ``n``: a function of the
+    ``state_dict``, so a resumed run draws what the original would have.
+    """
+    n = policy.n_data if n is None else int(n)
+    size = policy.options.fit_subset
+    if size is None or n <= size:
+        return None
+    seed = (_SUBSET_SEED + 1_000_003 * int(policy.num_fits) + n) % (2**63)
+    gen = torch.Generator().manual_seed(seed)
+    return torch.randperm(n, generator=gen)[:size].sort().values.to(policy.device)
+
+
+def restore_parameters(params: list[torch.Tensor], values: list[torch.Tensor]) -> None:
+    """Copies ``values`` into ``params`` (no grad)."""
+    with torch.no_grad():
+        for p, v in zip(params, values):
+            p.copy_(v)
+
+
+def mll_loss(gp, Z: torch.Tensor, Yt: torch.Tensor, jitter: float, objective: str, inducing: torch.Tensor | None = None) -> torch.Tensor:
+    """Negative exact MLL (``"fast"``, ``"gpytorch"``) or SGPR bound (``"sparse"``) per point, summed over outputs.
+
+    ``Z`` ``[n, d]`` are standardized inputs, ``Yt`` ``[m, n]`` standardized targets.
+    """
+    if objective == "sparse":
+        return -sgpr_collapsed_bound(gp, Z, Yt, inducing, jitter=jitter, inducing_jitter=INDUCING_JITTER).sum()
+    if objective == "fast":
+        return -exact_marginal_log_likelihood(gp, Z, Yt, jitter=jitter).sum()
+    mll = gpytorch.mlls.ExactMarginalLogLikelihood(gp.likelihood, gp)
+    with gpytorch.settings.cholesky_jitter(float_value=jitter, double_value=jitter), gpytorch.settings.max_cholesky_size(10**9):
+        return -mll(gp(Z), Yt).sum()
+
+
+def optimize(
+    loss_fn: Callable[[], torch.Tensor],
+    params: list[torch.Tensor],
+    *,
+    method: str,
+    iterations: int,
+    tolerance_grad: float,
+    tolerance_change: float,
+    adam_iterations: int = 150,
+    adam_lr: float = 0.05,
+    evaluations: list[int] | None = None,
+) -> tuple[float, int]:
+    """Minimizes ``loss_fn()`` over ``params`` with L-BFGS (strong Wolfe) or Adam; returns ``(loss, iterations)``.
+
+    Raises :class:`OptimizerFailed` on a non-finite loss, gradient or result, or an L-BFGS line search that
+    increased the loss or made no progress; ``NotPSDError`` propagates (a larger jitter may help).
+    ``evaluations[0]`` counts the objective evaluations.
+    """
+    evaluations = [0] if evaluations is None else evaluations
+    state = {"first": None, "first_grad": None}
+    records: list[tuple[float, list[torch.Tensor]]] = []  # (loss, parameters) of every evaluation
+
+    def closure():
+        opt.zero_grad(set_to_none=False)
+        loss = loss_fn()
+        evaluations[0] += 1
+        if not torch.isfinite(loss):
+            raise OptimizerFailed(f"non-finite loss ({loss.item()})")
+        loss.backward()
+        for p in params:
+            if p.grad is not None and not torch.isfinite(p.grad).all():
+                raise OptimizerFailed("non-finite gradient")
+        if state["first"] is None:
+            state["first"] = loss.item()
+            state["first_grad"] = max(float(p.grad.abs().max()) for p in params if p.grad is not None)
+        records.append((loss.item(), [p.detach().clone() for p in params]))
+        return loss
+
+    if method == "lbfgs":
+        opt = torch.optim.LBFGS(
+            params,
+            lr=1.0,
+            max_iter=max(1, iterations),
+            max_eval=int(1.5 * iterations) + 2,
+            tolerance_grad=tolerance_grad,
+            tolerance_change=tolerance_change,
+            history_size=20,
+            line_search_fn="strong_wolfe",
+        )
+        opt.step(closure)
+        iters = int(opt.state[opt._params[0]].get("n_iter", 0))
+    else:
+        opt = torch.optim.Adam(params, lr=adam_lr)
+        best, best_vals = math.inf, None
+        iters = 0
+        for _ in range(max(1, adam_iterations)):
+            try:
+                loss = closure().item()
+            except (OptimizerFailed, NotPSDError):
+                if best_vals is None:
+                    raise
+                break  # keep the best point seen so far
+            if loss < best:
+                best, best_vals = loss, [p.detach().clone() for p in params]
+            opt.step()
+            iters += 1
+        try:
+            with torch.no_grad():
+                final = loss_fn().item()
+        except NotPSDError:
+            final = math.nan
+        evaluations[0] += 1
+        if best_vals is not None and not (math.isfinite(final) and final <= best):
+            restore_parameters(params, best_vals)
+    for p in params:
+        if not torch.isfinite(p).all():
+            raise OptimizerFailed("non-finite hyperparameters after the optimizer step")
+    final = None
+    for loss_value, values in reversed(records[-4:]):  # L-BFGS ends at an evaluated point
+        if all(torch.equal(p, v) for p, v in zip(params, values)):
+            final = loss_value
+            break
+    if final is None:
+        with torch.no_grad():
+            final = loss_fn().item()
+        evaluations[0] += 1
+    if not math.isfinite(final):
+        raise OptimizerFailed(f"non-finite final loss ({final})")
+    first = state["first"]
+    if first is not None:
+        tol = 1e-9 * max(1.0, abs(first))
+        if final > first + tol:
+            raise OptimizerFailed(f"{method} increased the loss from {first:.6g} to {final:.6g} (line search failed)")
+        if method == "lbfgs" and final >= first - tol and state["first_grad"] > 100 * tolerance_grad and iterations > 0:
+            raise OptimizerFailed(
+                f"line search failed: no progress from loss {first:.6g} with gradient max-abs {state['first_grad']:.3g}"
+            )
+    return final, iters
+
+
+def fit_hyperparameters(
+    policy,
+    iterations: int | None = None,
+    *,
+    optimizer: str = "lbfgs",
+    objective: str | None = None,
+    features: torch.Tensor | None = None,
+) -> FitResult:
+    """Maximizes the marginal likelihood of ``policy``'s training set over its GP hyperparameters (warm start).
+
+    The standardization statistics are recomputed from the data first (the previous hyperparameters
+    re-expressed in the new units). L-BFGS runs from the current hyperparameters; a Cholesky failure
+    is retried with the next jitter level, any other failure falls back to Adam. With ``fit_subset``
+    and more points, the objective is the exact MLL of :func:`fit_subset_indices`; above
+    ``max_exact_points``, the SGPR bound over all points, jointly with the inducing inputs.
+
+    Args:
+        policy (GPPolicy): the novice.
+        iterations (int, optional): L-BFGS iterations (default: ``fit_iterations`` for the first fit,
+            ``warm_fit_iterations`` afterwards).
+        optimizer (str): ``"lbfgs"`` (Adam as fallback) or ``"adam"``.
+        objective (str, optional): ``"fast"`` or ``"gpytorch"`` (default: the policy's).
+        features (Tensor, optional): the training set's features ``[n, input_dim]``, if already computed.
+
+    Raises:
+        RuntimeError: if the policy has no data.
+        ValueError: for an unknown optimizer or objective.
+    """
+    t0 = time.perf_counter()
+    n = policy.n_data
+    options = policy.options
+    if n == 0:
+        raise RuntimeError(
+            "GPPolicy.fit() called with no training data (n_data == 0). Add data with "
+            "policy.set_data(X, Y) or policy.extend(X, Y) first; without data the policy predicts the prior."
+        )
+    if optimizer not in _OPTIMIZERS:
+        raise ValueError(f"GPPolicy.fit(optimizer={optimizer!r}): expected 'lbfgs' or 'adam'.")
+    objective = objective or options.objective
+    if objective not in _OBJECTIVES:
+        raise ValueError(f"GPPolicy.fit(objective={objective!r}): expected one of {_OBJECTIVES}.")
+    if iterations is None:
+        iterations = options.fit_iterations if int(policy.num_fits) == 0 else options.warm_fit_iterations
+    iterations = int(iterations)
+    gp = policy.gp
+
+    params = [p for p in gp.parameters() if p.requires_grad]
+    snapshot = [p.detach().clone() for p in params]
+    old_stats = [getattr(policy, k).clone() for k in STATISTICS]
+    inducing = None
+    with torch.no_grad():
+        F = training_features(policy) if features is None else features.detach().to(torch.float64)
+        Y = policy.train_targets[:n]
+        new_stats = (*input_statistics(F, options), *target_statistics(Y, options))
+        if int(policy.num_fits) > 0:
+            # warm start from the previous hyperparameters in output units: the new statistics
+            # re-express the previous optimum instead of silently changing it
+            rescale_hyperparameters(gp, options, old_stats, new_stats)
+        for name, val in zip(STATISTICS, new_stats):
+            getattr(policy, name).copy_(val)
+        x_mean, x_std, y_mean, y_std = new_stats
+        Z = (F - x_mean) / x_std
+        Yt = ((Y - y_mean) / y_std).T.contiguous()
+        sparse = policy.sparse
+        subset = None
+        if sparse:
+            # SGPR: the bound on all n points, jointly over the hyperparameters and the inducing inputs
+            old_inducing = (policy.inducing_inputs.clone(), policy.num_inducing.clone())
+            if features is not None or int(policy.num_inducing) == 0:
+                choose_inducing_inputs(policy, F)  # first sparse fit, or new features (deep kernel)
+            inducing = nn.Parameter(((policy.inducing_inputs - x_mean) / x_std).clone())
+            params = params + [inducing]
+            snapshot = snapshot + [inducing.detach().clone()]
+            objective = "sparse"
+        else:
+            subset = fit_subset_indices(policy, n)
+            if subset is not None:
+                Z, Yt = Z[subset], Yt[:, subset].contiguous()
+    start = [p.detach().clone() for p in params]
+    gp.set_train_data(Z, Yt, strict=False)
+
+    messages: list[str] = []
+    evaluations = [0]
+    accepted = None
+    optimizers = ["lbfgs", "adam"] if optimizer == "lbfgs" else ["adam"]
+    gp.train()
+    try:
+        for method in optimizers:
+            for jitter in options.jitter_levels:
+                restore_parameters(params, start)
+                try:
+                    loss, iters = optimize(
+                        lambda: mll_loss(gp, Z, Yt, jitter, objective, inducing), params, method=method,
+                        iterations=iterations, tolerance_grad=options.fit_tolerance_grad,
+                        tolerance_change=options.fit_tolerance_change, adam_iterations=options.adam_iterations,
+                        adam_lr=options.adam_lr, evaluations=evaluations,
+                    )
+                    accepted = (method, jitter, loss, iters)
+                    break
+                except NotPSDError as err:
+                    messages.append(f"{method} (jitter {jitter:g}): kernel matrix not positive definite ({short_error(err)})")
+                    continue
+                except (OptimizerFailed, RuntimeError, ValueError, ArithmeticError) as err:
+                    messages.append(f"{method} (jitter {jitter:g}): {short_error(err)}")
+                    break
+            if accepted is not None:
+                break
+    finally:
+        gp.eval()
+
+    seconds = time.perf_counter() - t0
+    if accepted is None:
+        restore_parameters(params, snapshot)
+        with torch.no_grad():
+            for name, val in zip(STATISTICS, old_stats):
+                getattr(policy, name).copy_(val)
+            if sparse:
+                policy.inducing_inputs.copy_(old_inducing[0])
+                policy.num_inducing.copy_(old_inducing[1])
+        msg = (
+            "GPPolicy.fit() failed: " + "; ".join(messages) + ". The previous hyperparameters and normalization "
+            "statistics were restored (predictions use them with the current data); the next fit() tries again."
+        )
+        warnings.warn(msg, GPFitWarning, stacklevel=3)
+        result = FitResult(False, float("nan"), 0, evaluations[0], seconds, msg, None, None, n)
+    else:
+        method, jitter, loss, iters = accepted
+        if sparse:
+            with torch.no_grad():
+                policy.inducing_inputs.copy_(inducing.detach() * x_std + x_mean)
+        converged = method == "lbfgs" and iters < iterations
+        msg = (
+            f"{method}: {iters} iterations ({evaluations[0]} evaluations), loss {loss:.6g}"
+            + (f" (MLL of a random subset of {Z.shape[0]} of {n} points)" if subset is not None else "")
+            + (f" (sparse GP: SGPR bound, {options.inducing_points} inducing inputs, {n} points)" if sparse else "")
+            + (", converged" if converged else ", iteration limit reached")
+        )
+        if messages:
+            msg = "; ".join(messages) + f"; then {msg}"
+            warnings.warn("GPPolicy.fit(): " + msg, GPFitWarning, stacklevel=3)
+        result = FitResult(
+            True, loss, iters, evaluations[0], seconds, msg, method, jitter, n, converged,
+            None if subset is None else int(subset.numel()),
+        )
+        with torch.no_grad():
+            policy.num_fits.add_(1)
+    policy.data_version.add_(1)
+    policy._data_version += 1
+    policy.last_fit = result
+    return result

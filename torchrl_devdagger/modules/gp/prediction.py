@@ -1,0 +1,97 @@
+"""Prediction of a GP novice at observations: input checks, features, the cached posterior, output checks.
+
+This is the per-step hot path of a novice policy: one call of :func:`predict_stacked` per env step.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from torchrl_devdagger.modules.gp.training_set import features_of
+
+__all__ = ["predict_stacked"]
+
+
+def predict_stacked(policy, x: torch.Tensor, name: str) -> torch.Tensor:
+    """``[3, *batch, action_dim]`` (loc, scale, latent_scale) at observations ``x``, in the output dtype.
+
+    The output dtype is ``x``'s float dtype (the default dtype for integer ``x``). ``name`` names the
+    input in error messages. Call under ``torch.no_grad()``.
+    """
+    if x.ndim == 0:
+        expected = policy._obs_shape if policy._obs_shape is not None else "the observation shape"
+        raise ValueError(
+            f"GPPolicy: the input {name} is a scalar (shape ()); it must have shape [..., *obs_shape], obs_shape = "
+            f"{expected} (e.g. [{policy.input_dim}] for one observation)."
+        )
+    if x.is_complex():
+        raise ValueError(f"GPPolicy: the input {name} must be real, got dtype {x.dtype}.")
+    if policy.options.check_finite and x.is_floating_point():
+        # one reduction: a non-finite entry makes the sum non-finite (an overflowing sum falls through)
+        if not math.isfinite(x.sum().item()) and not bool(torch.isfinite(x).all()):
+            raise ValueError(
+                f"GPPolicy: the input {name} contains non-finite values (nan/inf). The GP cannot predict at "
+                "non-finite inputs; check the environment/observation transforms."
+            )
+    cache = policy._cache
+    predictor = cache.predictor if cache.valid(policy) else cache.rebuild(policy)
+    if policy.feature is None:
+        if x.shape[-1] != policy.input_dim:
+            raise ValueError(
+                f"GPPolicy: the input {name} has shape {tuple(x.shape)}, but the policy has input_dim="
+                f"{policy.input_dim} and no feature module, so it expects shape [..., {policy.input_dim}]."
+            )
+        batch_shape = x.shape[:-1]
+        f = x.reshape(-1, policy.input_dim) if x.ndim != 2 else x
+        if not f.is_floating_point():
+            f = f.to(torch.float64)
+    else:
+        obs_shape = policy._obs_shape
+        if obs_shape is not None:
+            k = len(obs_shape)
+            if x.ndim < k or tuple(x.shape[x.ndim - k :]) != obs_shape:
+                raise ValueError(
+                    f"GPPolicy: the input {name} has shape {tuple(x.shape)}, which does not end with the "
+                    f"observation shape {obs_shape} of the training data."
+                )
+            batch_shape = x.shape[: x.ndim - k]
+            f = features_of(policy, x.reshape(-1, *obs_shape))
+        else:  # feature module, no data yet: the feature module handles the batch dims
+            f = features_of(policy, x)
+            batch_shape = f.shape[:-1]
+            f = f.reshape(-1, f.shape[-1])
+        if f.ndim != 2 or f.shape[-1] != policy.input_dim:
+            raise ValueError(
+                f"GPPolicy: the feature module maps the input {name} of shape {tuple(x.shape)} to features of "
+                f"shape {tuple(f.shape)}, but input_dim={policy.input_dim}: set input_dim to the feature dimension."
+            )
+    out = predictor.stacked(f)  # [3, m, N] float64
+    out_dtype = x.dtype if x.is_floating_point() else torch.get_default_dtype()
+    if out.numel():  # never a silent nan/inf in loc/scale: one reduction (nan propagates through amax)
+        big = out.abs().amax().item()
+        limit = torch.finfo(out_dtype).max
+        if not big <= limit:
+            _refuse_output(big, limit, out_dtype, name)
+    if out_dtype != torch.float64:
+        out = out.to(out_dtype)
+    out = out.transpose(1, 2)  # [3, N, m]
+    if policy.action_dim > 1:
+        out = out.contiguous()
+    if len(batch_shape) != 1:
+        out = out.reshape(3, *batch_shape, policy.action_dim)
+    return out
+
+
+def _refuse_output(big: float, limit: float, out_dtype: torch.dtype, name: str) -> None:
+    if math.isfinite(big):
+        raise ValueError(
+            f"GPPolicy: the prediction at the input {name} has values of magnitude up to {big:.3g}, which do not fit "
+            f"in {out_dtype} (the output dtype follows the observation dtype; largest finite value {limit:.3g}): "
+            "pass float64 observations, or rescale the targets."
+        )
+    raise ValueError(
+        f"GPPolicy: the prediction at the input {name} is not finite (nan/inf): the input, the training data or "
+        "the hyperparameters are beyond what the GP's float64 arithmetic can hold. Rescale the observations and "
+        "targets (then set_data() and fit() again)."
+    )
