@@ -19,43 +19,66 @@ Usage: ``python bench/collect_scaling.py [--workers 2] [--state-frames 4000] [--
 from __future__ import annotations
 
 import argparse
+import functools
 import os
+import sys
 import time
+from pathlib import Path
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 import torch  # noqa: E402
-from omegaconf import OmegaConf  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+from compose import compose  # noqa: E402
+
+from torchrl_devdagger.config import RecipeConfig  # noqa: E402
 from torchrl_devdagger.dagger import make_collector  # noqa: E402
-from torchrl_devdagger.envs import make_env  # noqa: E402
+from torchrl_devdagger.envs import make_cartpole_env  # noqa: E402
 from torchrl_devdagger.experts import PIDExpert  # noqa: E402
 from torchrl_devdagger.factories import (  # noqa: E402
+    make_expert,
+    make_gate,
     make_learner,
-    make_protocol,
     make_training_env,
     make_training_env_fns,
-    make_gate_from_config,
-    make_expert_from_config,
 )
-from torchrl_devdagger.tables import CONF  # noqa: E402
 
-GATE = {"name": "never"}
-EXPERT = {"name": "pid"}
+# the paper protocol's env (100-step episodes), the PID expert, a gate that never queries, the recipe's GP novice
+# (novice=gp) and the visual one's encoder (encoder=state_aux)
+OVERRIDES = ["protocol=paper", "expert.name=pid", "gate=never", "novice=gp", "encoder=state_aux", "seed=0"]
 
 
-def make_novice(env_cfg: dict, protocol, seed: int = 0):
+def run_config(env_overrides: list[str], workers: int, frames: int) -> RecipeConfig:
+    """The run's config: the recipe's, on ``workers`` collector workers, with the env ``env_overrides``.
+
+    Its ``collector.total_frames`` only has to pass the config's check (a multiple of the workers): the
+    collectors here are built for ``frames`` steps.
+    """
+    total = workers * max(1, frames // workers)
+    return RecipeConfig.from_dict(compose("devdagger", [*OVERRIDES, *env_overrides, f"collector.num_workers={workers}",
+                                                        f"collector.total_frames={total}"]))
+
+
+def make_novice(cfg: RecipeConfig, seed: int = 0):
     """The novice of a run, conditioned on one expert episode (its data fixed, no fit)."""
-    encoder = OmegaConf.to_container(OmegaConf.load(CONF / "encoder" / "state_aux.yaml"))
-    novice = OmegaConf.to_container(OmegaConf.load(CONF / "novice" / "gp.yaml"))
-    learner = make_learner(novice, env_cfg=env_cfg, encoder_cfg=encoder, device="cpu", seed=seed)
-    env = make_env(env_cfg.get("name", "CartPole-v1"), max_steps=protocol.max_steps, seed=12345,
-                   **{k: v for k, v in env_cfg.items() if k != "name"})
-    data = env.rollout(protocol.max_steps, PIDExpert())
+    learner = make_learner(cfg.novice, env=cfg.env, encoder=cfg.encoder, device="cpu", seed=seed)
+    env = make_cartpole_env(max_steps=cfg.protocol.max_steps, seed=12345, **cfg.env.env_kwargs())
+    data = env.rollout(cfg.protocol.max_steps, PIDExpert())
     env.close()
-    key = "pixels" if env_cfg.get("from_pixels") else "observation"
-    learner.module.set_data(data[key], data["expert_action"].to(torch.float64))
+    learner.module.set_data(data[cfg.env.input_key], data["expert_action"].to(torch.float64))
     return learner.policy
+
+
+def _one_thread(make_env):
+    """A worker's env factory, run with one torch thread (the workers are the parallelism)."""
+    torch.set_num_threads(1)
+    return make_env()
+
+
+def worker_env_fns(cfg: RecipeConfig) -> list:
+    """The workers' env factories (picklable), each setting its worker's torch threads to one."""
+    return [functools.partial(_one_thread, fn) for fn in make_training_env_fns(cfg)]
 
 
 def throughput(env, policy, frames: int, frames_per_batch: int, backend: str = "multiprocessing") -> tuple[float, float]:
@@ -87,18 +110,18 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    protocol = make_protocol(OmegaConf.to_container(OmegaConf.load(CONF / "protocol" / "paper.yaml")))
     n = args.workers
     rows = []
-    for name, env_cfg, frames in (
-        ("state", {"name": "CartPole-v1"}, args.state_frames),
-        ("pixels", {"name": "CartPole-v1", "from_pixels": True, "frame_size": 64, "frames": 2, "renderer": args.renderer},
-         args.pixel_frames),
+    for name, env_overrides, frames in (
+        ("state", ["env.name=CartPole-v1"], args.state_frames),
+        ("pixels", ["env.name=CartPole-v1", "env.from_pixels=true", "env.frame_size=64", "env.frames=2",
+                    f"env.renderer={args.renderer}"], args.pixel_frames),
     ):
-        policy = make_novice(env_cfg, protocol)
-        single = make_training_env(env_cfg, protocol, make_expert_from_config(EXPERT), make_gate_from_config(GATE, seed=0), seed=0)
+        single_cfg, cfg = run_config(env_overrides, 1, frames), run_config(env_overrides, n, frames)
+        policy = make_novice(single_cfg)
+        single = make_training_env(single_cfg, make_expert(single_cfg.expert), make_gate(single_cfg.gate, seed=0))
         start1, rate1 = throughput(single, policy, frames, args.batch_per_worker)
-        fns = make_training_env_fns(env_cfg, protocol, EXPERT, GATE, seed=0, num_workers=n)
+        fns = worker_env_fns(cfg)
         startn, raten = throughput(fns, policy, frames, args.batch_per_worker * n)
         rows.append((name, f"1 (in-process)", start1, rate1, 1.0))
         rows.append((name, f"{n} (multiprocessing)", startn, raten, raten / rate1))

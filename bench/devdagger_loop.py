@@ -10,21 +10,23 @@ Usage: ``python bench/devdagger_loop.py [--frames 1000] [--seed 0] [--novice gp]
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 import warnings
+from pathlib import Path
 
 import torch
 
-from pathlib import Path
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+from compose import compose  # noqa: E402
 
-from omegaconf import OmegaConf
+from torchrl_devdagger.config import collection_batch  # noqa: E402
+from torchrl_devdagger.dagger import DAggerTrainer, ExpertQueryTransform, LabelledReplayBuffer, make_collector  # noqa: E402
+from torchrl_devdagger.envs import make_cartpole_env  # noqa: E402
+from torchrl_devdagger.experts import PIDExpert  # noqa: E402
+from torchrl_devdagger.factories import make_gate, make_learner  # noqa: E402
 
-from torchrl_devdagger.dagger import DAggerTrainer, ExpertQueryTransform, LabelledReplayBuffer
-from torchrl_devdagger.envs import make_cartpole_env
-from torchrl_devdagger.experts import PIDExpert
-from torchrl_devdagger.factories import make_gate_from_config, make_learner
-
-CONF = Path(__file__).resolve().parents[1] / "recipes" / "conf"
+REFIT_EVERY = 30
 
 
 class Timed:
@@ -46,17 +48,18 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--novice", default="gp", help="a config of recipes/conf/novice (gp, gp_paper)")
-    parser.add_argument("--gate", default="uncertainty", help="a config of recipes/conf/gate")
+    parser.add_argument("--novice", default="gp", help="the recipe's novice=<name> (recipes/conf/novice: gp, gp_paper)")
+    parser.add_argument("--gate", default="uncertainty", help="the recipe's gate=<name> (recipes/conf/gate)")
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
     torch.manual_seed(args.seed)
 
+    cfg = compose("devdagger", [f"novice={args.novice}", f"gate={args.gate}"])  # the recipe's novice and gate configs
     expert = PIDExpert()
-    gate = make_gate_from_config(OmegaConf.to_container(OmegaConf.load(CONF / "gate" / f"{args.gate}.yaml")), seed=args.seed)
+    gate = make_gate(cfg["gate"], seed=args.seed)
     env = make_cartpole_env(max_steps=100, seed=args.seed)
     env.append_transform(ExpertQueryTransform(expert, gate))
-    learner = make_learner(OmegaConf.to_container(OmegaConf.load(CONF / "novice" / f"{args.novice}.yaml")))
+    learner = make_learner(cfg["novice"])
     policy_timer = Timed(learner.policy.forward)
     learner.policy.forward = policy_timer
     gate_timer = Timed(gate.decide)
@@ -68,9 +71,11 @@ def main() -> None:
     condition_timer = Timed(learner.condition)
     learner.condition = condition_timer
 
-    trainer = DAggerTrainer(env, learner, LabelledReplayBuffer(5000), total_frames=args.frames, refit_every=30, progress=False)
-    start = time.perf_counter()
-    result = trainer.train()
+    start = time.perf_counter()  # the collector's construction (its first reset) counts, as in a run
+    collector = make_collector(env, learner.policy, frames_per_batch=collection_batch(args.frames, REFIT_EVERY),
+                               total_frames=args.frames)
+    trainer = DAggerTrainer(collector, learner, LabelledReplayBuffer(5000), total_frames=args.frames, refit_every=REFIT_EVERY)
+    result = trainer.train(progress=False)
     wall = time.perf_counter() - start
 
     parts = {

@@ -66,7 +66,7 @@ def bench_policy(policy: GPPolicy, X, Y, args, gen) -> dict:
         "build_s": build_s,
         "one_ms": one,
         "batch_ms": batch,
-        "cache_mb": policy._predictor.memory_bytes() / 2**20,
+        "cache_mb": policy.predictor.memory_bytes() / 2**20,
         "sparse": policy.sparse,
     }
 

@@ -15,7 +15,7 @@ The cadence is chosen to finish in under ~10 minutes on 2 busy cores, and says w
   so the cap is reached after ``max_size`` steps and ~98% of the labels are evicted later; the
   novice drives (``--expert-drives`` lets the expert drive instead: 500-step episodes). ``--gate
   uncertainty`` is DevDAgger's gate (few labels: the cap may never be reached).
-* the GP novice is the recipe's (``recipes/conf/novice/gp.yaml``) without the mirror, without
+* the GP novice is the recipe's (``novice=gp``) without the mirror, without
   online conditioning (``condition_online=false``: between refits it does not change), and sparse
   above ``--max-exact-points`` (default 1000) points: the SGPR GP on ``--inducing-points`` (256)
   inducing inputs, ``O(M^2)`` per query whatever the dataset size. The collection loop itself (env,
@@ -44,14 +44,16 @@ import warnings
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 
-from torchrl_devdagger.dagger import DAggerTrainer, ExpertQueryTransform, LabelledReplayBuffer
-from torchrl_devdagger.envs import make_cartpole_env
-from torchrl_devdagger.experts import PIDExpert
-from torchrl_devdagger.factories import make_dataset, make_gate_from_config, make_learner
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+from compose import compose  # noqa: E402
 
-CONF = Path(__file__).resolve().parents[1] / "recipes" / "conf"
+from torchrl_devdagger.config import collection_batch  # noqa: E402
+from torchrl_devdagger.dagger import DAggerTrainer, EnvSnapshot, ExpertQueryTransform, LabelledReplayBuffer, make_collector  # noqa: E402
+from torchrl_devdagger.envs import make_cartpole_env  # noqa: E402
+from torchrl_devdagger.experts import PIDExpert  # noqa: E402
+from torchrl_devdagger.factories import make_dataset, make_gate, make_learner  # noqa: E402
+
 LISTS = ("episode_lengths", "thresholds", "query_rates", "labels_per_batch")
 
 
@@ -113,7 +115,7 @@ def main() -> None:
     parser.add_argument("--report-at", type=int, nargs="+", default=[10_000, 50_000, 100_000])
     parser.add_argument("--max-size", type=int, default=2000)
     parser.add_argument("--when-full", default="drop_oldest", choices=["drop_oldest", "drop_lowest_std"])
-    parser.add_argument("--gate", default="always", help="a config of recipes/conf/gate (always, uncertainty, random, ...)")
+    parser.add_argument("--gate", default="always", help="the recipe's gate=<name> (recipes/conf/gate: always, uncertainty, random, ...)")
     parser.add_argument("--expert-drives", action="store_true", help="the expert's action is executed where it labels")
     parser.add_argument("--refit-every", type=int, default=5000)
     parser.add_argument("--fit-iterations", type=int, default=5)
@@ -127,11 +129,13 @@ def main() -> None:
     warnings.filterwarnings("ignore")
     torch.manual_seed(args.seed)
 
-    gate_cfg = OmegaConf.to_container(OmegaConf.load(CONF / "gate" / f"{args.gate}.yaml"))
-    gate = make_gate_from_config(gate_cfg, seed=args.seed)
+    cfg = compose("devdagger", [f"gate={args.gate}", "novice=gp"])  # the recipe's gate and GP novice configs
+    gate = make_gate(cfg["gate"], seed=args.seed)
     env = make_cartpole_env(max_steps=500, seed=args.seed)
     env.append_transform(ExpertQueryTransform(PIDExpert(), gate, execute_expert=args.expert_drives))
-    novice_cfg = OmegaConf.to_container(OmegaConf.load(CONF / "novice" / "gp.yaml"))
+    if not args.no_checkpoints:
+        env.append_transform(EnvSnapshot())  # the checkpoints hold the env's state, as a recipe run's do
+    novice_cfg = dict(cfg["novice"])
     novice_cfg.update(
         mirror=False, condition_online=args.condition_online, fit_iterations=args.fit_iterations,
         warm_fit_iterations=args.fit_iterations, fit_subset=args.fit_subset,
@@ -145,16 +149,18 @@ def main() -> None:
     reporter = Reporter(args.report_at)
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = None if args.no_checkpoints else Path(tmp) / "run"
-        trainer = DAggerTrainer(env, learner, dataset, total_frames=args.frames, refit_every=args.refit_every,
-                                progress=False, run_dir=run_dir, callbacks=[reporter])
         print(f"soak: {args.frames} steps, gate={args.gate}, {'expert' if args.expert_drives else 'novice'} drives, "
               f"dataset.max_size={args.max_size} ({args.when_full}), GP capacity {novice_cfg['capacity']}, refit every "
               f"{args.refit_every} steps ({args.fit_iterations} L-BFGS iterations, fit_subset={args.fit_subset}), "
               f"max_exact_points={args.max_exact_points or None} (inducing_points={args.inducing_points}), "
               f"condition_online={args.condition_online}, checkpoints={'no' if run_dir is None else 'yes'}, "
               f"torch threads {torch.get_num_threads()}", flush=True)
-        start = time.perf_counter()
-        result = trainer.train()
+        start = time.perf_counter()  # the collector's construction (its first reset) counts, as in a run
+        collector = make_collector(env, learner.policy, frames_per_batch=collection_batch(args.frames, args.refit_every),
+                                   total_frames=args.frames)
+        trainer = DAggerTrainer(collector, learner, dataset, total_frames=args.frames, refit_every=args.refit_every,
+                                run_dir=run_dir, callbacks=[reporter])
+        result = trainer.train(progress=False)
         wall = time.perf_counter() - start
         check = "-"
         if run_dir is not None:

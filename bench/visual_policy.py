@@ -12,9 +12,10 @@ the content):
   examples, whose eval-mode call runs the train inputs through it with the test input), plus the
   exact posterior built from those latents, and the ratio;
 * a forward pass of the encoder alone on one observation;
-* deep-kernel refit seconds (``fit(train_feature=True)`` with the default
-  :class:`~torchrl_devdagger.modules.DeepKernelFit`) at n = 300 and n = 1000: the first fit of a
-  fresh policy and a warm refit after 30 more points (what a DevDAgger loop does every 30 steps).
+* deep-kernel refit seconds (:func:`~torchrl_devdagger.modules.fit_deep_kernel` with the default
+  :class:`~torchrl_devdagger.modules.DeepKernelFit`) at n = 300, 600 and 1000 (``--refit-sizes``): the
+  first fit of a fresh policy and a warm refit after 30 more points (what a DevDAgger loop does every
+  30 steps).
 
 Run::
 
@@ -31,7 +32,7 @@ import time
 import torch
 from tensordict import TensorDict
 
-from torchrl_devdagger.modules import ExactGPPredictor, GPPolicy, PixelEncoder
+from torchrl_devdagger.modules import ExactGPPredictor, GPPolicy, PixelEncoder, fit_deep_kernel
 
 from _timing import median_ms
 
@@ -83,7 +84,7 @@ def bench_call(args) -> dict:
     policy, X, Y = make_policy(args.n, args, gen)
     torch.manual_seed(0)
     t0 = time.perf_counter()
-    fit = policy.fit(train_feature=True)
+    fit = fit_deep_kernel(policy)
     fit_s = time.perf_counter() - t0
     obs_pool, _ = moving_squares(64, gen)
     tds = [TensorDict(pixels=o, batch_size=[]) for o in obs_pool]
@@ -116,11 +117,11 @@ def bench_refit(n: int, args) -> dict:
     torch.manual_seed(0)
     t0 = time.perf_counter()
     kw = {} if args.batch_size is None else {"batch_size": args.batch_size}
-    cold = policy.fit(train_feature=True, **kw)
+    cold = fit_deep_kernel(policy, **kw)
     cold_s = time.perf_counter() - t0
     policy.extend(X[n:], Y[n:])
     t0 = time.perf_counter()
-    warm = policy.fit(train_feature=True, **kw)
+    warm = fit_deep_kernel(policy, **kw)
     warm_s = time.perf_counter() - t0
     if not (cold.success and warm.success):
         raise RuntimeError(f"refit failed: {cold.message} / {warm.message}")
@@ -141,7 +142,7 @@ def main() -> None:
         type=int,
         default=1,
         help="torch.set_num_threads for the whole run (default 1: reproducible on shared machines; 0 keeps "
-        "torch's default). GPPolicy's num_threads='auto' applies on top for the GP computations.",
+        "torch's default). GPPolicy itself never changes torch's threads.",
     )
     parser.add_argument("--quick", action="store_true", help="fewer repetitions")
     args = parser.parse_args()

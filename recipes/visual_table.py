@@ -22,7 +22,7 @@ PIX = ("env.from_pixels=true",)
 # Visual DevDAgger's collection: the expert drives (and labels) the first episode, and a uniform
 # random action replaces the executed one 20% of the time (DART-style), so the gate sees the
 # perturbed states that the noisy evaluation reaches. Without these the visual gate asked for
-# 3-5 labels beyond the warm-up and the novice balanced 36 steps (seed 0; README "Visual results").
+# 3-5 labels beyond the warm-up and the novice balanced 36 steps (seed 0; docs/visual.md).
 DEV = (*PIX, "gate.warmup_steps=100", "collector.random_action_prob=0.2")
 DAGGER = (*PIX, "encoder.feature_growth=3", "+novice.pixels.warm_fit_iterations=10")
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from builders import TINY, cartpole_gp, compose, make_trainer, query_env, run_recipe, run_until
+from builders import TINY, cartpole_gp, cartpole_trainer, make_trainer, query_env, recipe_cfg, run_recipe, run_until
 
 # One torch thread, as the recipes run by default (threads=1): the library never changes torch's setting.
 torch.set_num_threads(1)
@@ -22,7 +22,7 @@ def seeded():
 def recipe_config():
     """``recipe_config(*overrides, recipe="devdagger")``: a composed config of ``recipes/conf`` (plain values)."""
     def make(*overrides: str, recipe: str = "devdagger", tiny: bool = False) -> dict:
-        return compose(recipe, [*(TINY if tiny else ()), *overrides])
+        return recipe_cfg(*overrides, recipe=recipe, base=TINY if tiny else ())
     return make
 
 
@@ -36,6 +36,13 @@ def recipe_run():
 def trainer_factory():
     """``trainer_factory(env, learner, dataset, total_frames=..., ...)``: a DAggerTrainer over an in-process collector."""
     return make_trainer
+
+
+@pytest.fixture
+def cartpole_run():
+    """``cartpole_run(run_dir=None, frames=..., gate=None, expert=None, learner=None, ...)``: a seeded in-process
+    cart-pole trainer (query env, GP novice, 1000-row dataset), see ``builders.cartpole_trainer``."""
+    return cartpole_trainer
 
 
 @pytest.fixture

@@ -11,15 +11,11 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_devdagger.dagger import EnsembleLearner, QuantileGate, WarmupGate, make_gate
-from builders import compose, run_recipe
+from builders import compose, paper_feature, recipe_cfg, run_recipe
 from torchrl_devdagger.config import RecipeConfig
 from torchrl_devdagger import factories
 from torchrl_devdagger.factories import make_learner
-from torchrl_devdagger.modules import FeatureScaling, MLPEnsemble
-
-
-def _feature():
-    return FeatureScaling([2, 3], [100.0, 10.0])
+from torchrl_devdagger.modules import MLPEnsemble
 
 
 def _steps(values: torch.Tensor, key: str = "scale"):
@@ -133,7 +129,7 @@ def _labels(x):
 
 
 def test_ensemble_one_batched_forward_matches_each_member():
-    ensemble = MLPEnsemble(2, 1, members=4, num_cells=(8, 8), feature=_feature())
+    ensemble = MLPEnsemble(2, 1, members=4, num_cells=(8, 8), feature=paper_feature())
     x = torch.randn(6, 4)
     out = ensemble(x)
     assert out.shape == (4, 6, 1)
@@ -152,7 +148,7 @@ def test_ensemble_one_batched_forward_matches_each_member():
 
 def test_ensemble_std_is_larger_far_from_the_data():
     generator = torch.Generator().manual_seed(0)
-    learner = EnsembleLearner(2, 1, feature=_feature(), epochs=200, seed=0)
+    learner = EnsembleLearner(2, 1, feature=paper_feature(), epochs=200, seed=0)
     x = _states(200, generator)
     info = learner.refit(x, _labels(x))
     assert info["fit_ok"] == 1.0
@@ -171,7 +167,7 @@ def test_ensemble_mirror_generalizes_to_the_mirror_half_of_the_state_space(mirro
     generator = torch.Generator().manual_seed(3)
     x = _states(200, generator).abs()  # only states with theta, theta_dot > 0
     probe = -_states(100, generator).abs()  # the other half
-    learner = EnsembleLearner(2, 1, feature=_feature(), epochs=200, mirror=mirror, seed=0)
+    learner = EnsembleLearner(2, 1, feature=paper_feature(), epochs=200, mirror=mirror, seed=0)
     learner.refit(x, _labels(x))
     loc = learner.policy(TensorDict(observation=probe, batch_size=[100]))["loc"]
     error = ((loc - _labels(probe)).abs().mean() / _labels(probe).abs().mean()).item()
@@ -184,12 +180,12 @@ def test_ensemble_mirror_generalizes_to_the_mirror_half_of_the_state_space(mirro
 
 def test_ensemble_members_see_different_resamples():
     generator = torch.Generator().manual_seed(4)
-    learner = EnsembleLearner(2, 1, feature=_feature(), epochs=5, seed=7)
+    learner = EnsembleLearner(2, 1, feature=paper_feature(), epochs=5, seed=7)
     x = _states(50, generator)
     before = learner.generator.get_state()
     learner.refit(x, _labels(x))
     assert not torch.equal(before, learner.generator.get_state())
-    again = EnsembleLearner(2, 1, feature=_feature(), epochs=5, seed=7)
+    again = EnsembleLearner(2, 1, feature=paper_feature(), epochs=5, seed=7)
     again.refit(x, _labels(x))
     probe = TensorDict(observation=x, batch_size=[50])
     assert torch.equal(again.policy(probe.clone())["loc"], learner.policy(probe.clone())["loc"]), "seeded"
@@ -198,12 +194,12 @@ def test_ensemble_members_see_different_resamples():
 def test_ensemble_state_dict_round_trip_gives_identical_outputs_and_next_refit():
     generator = torch.Generator().manual_seed(5)
     x1, x2 = _states(60, generator), _states(90, generator)
-    learner = EnsembleLearner(2, 1, feature=_feature(), epochs=30, mirror=True, seed=1)
+    learner = EnsembleLearner(2, 1, feature=paper_feature(), epochs=30, mirror=True, seed=1)
     learner.refit(x1, _labels(x1))
     buffer = io.BytesIO()
     torch.save(learner.state_dict(), buffer)  # as the trainer's checkpoint (weights_only load)
     buffer.seek(0)
-    restored = EnsembleLearner(2, 1, feature=_feature(), epochs=30, mirror=True, seed=99)
+    restored = EnsembleLearner(2, 1, feature=paper_feature(), epochs=30, mirror=True, seed=99)
     restored.load_state_dict(torch.load(buffer, weights_only=True))
     probe = TensorDict(observation=_states(20, generator, spread=0.3), batch_size=[20])
     a, b = learner.policy(probe.clone()), restored.policy(probe.clone())
@@ -230,18 +226,14 @@ def test_make_learner_builds_the_ensemble_from_its_yaml():
 
 
 # ------------------------------------------------------------------ recipes
-TINY = ["collector.total_frames=90", "diagnostics.episodes=0", "logger=none", "progress=false", "protocol.eval_episodes=2"]
-THRIFTY = ["protocol=paper", "gate=quantile", "gate.rate=0.03"]
-ENSEMBLE = ["protocol=paper", "novice=ensemble", "gate=quantile", "gate.std=predictive", "gate.rate=0.03"]
-
-
-def _compose(overrides):
-    return compose("devdagger", [*overrides, *TINY])
+# On builders.TINY's quick paper protocol, with 90 training steps.
+THRIFTY = ["gate=quantile", "gate.rate=0.03", "collector.total_frames=90"]
+ENSEMBLE = ["novice=ensemble", "gate=quantile", "gate.std=predictive", "gate.rate=0.03", "collector.total_frames=90"]
 
 
 @pytest.mark.parametrize("overrides", [THRIFTY, ENSEMBLE], ids=["devdagger_quantile", "ensemble_quantile"])
 def test_recipe_end_to_end(tmp_path, overrides):
-    results = run_recipe(_compose(overrides), tmp_path)
+    results = run_recipe(recipe_cfg(*overrides), tmp_path)
     on_disk = json.loads((tmp_path / "results.json").read_text())
     assert on_disk["expert_labels"] == results["expert_labels"]
     assert 20 <= results["expert_labels"] <= 90, "the 20 warm-up steps are labelled, and no more than the steps"
@@ -249,7 +241,7 @@ def test_recipe_end_to_end(tmp_path, overrides):
     assert math.isfinite(results["train"]["thresholds"][-1]), "the quantile threshold is reported"
     assert len(results["novice"]["episode_lengths"]) == 2
     if "novice=ensemble" in overrides:  # novice.pt: the ensemble's state dict
-        novice = make_learner(_compose(overrides)["novice"])
+        novice = make_learner(recipe_cfg(*overrides)["novice"])
         novice.module.load_state_dict(torch.load(tmp_path / "novice.pt", weights_only=True))
         assert novice.module.rescale.std.item() < 0.1, "fitted to the expert's command units"
     else:
@@ -257,14 +249,14 @@ def test_recipe_end_to_end(tmp_path, overrides):
 
 
 def test_config_checks_for_the_baselines(tmp_path):
-    cfg = _compose(ENSEMBLE)
+    cfg = recipe_cfg(*ENSEMBLE)
     with pytest.raises(ValueError, match="state inputs"):
         RecipeConfig.from_dict({**cfg, "env": {**cfg["env"], "from_pixels": True}})
     with pytest.raises(ValueError, match="gate.name='uncertainty'"):
-        RecipeConfig.from_dict(_compose(["protocol=paper", "novice=ensemble"]))
+        RecipeConfig.from_dict(recipe_cfg("novice=ensemble", "collector.total_frames=90"))
     with pytest.raises(ValueError, match=r"gate\.rate"):
         RecipeConfig.from_dict({**cfg, "gate": {**cfg["gate"], "rate": 0.0}})
     with pytest.raises(ValueError, match=r"novice\.members"):
         RecipeConfig.from_dict({**cfg, "novice": {**cfg["novice"], "members": 1}})
     RecipeConfig.from_dict(cfg)
-    RecipeConfig.from_dict(_compose(THRIFTY))
+    RecipeConfig.from_dict(recipe_cfg(*THRIFTY))

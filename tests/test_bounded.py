@@ -8,20 +8,10 @@ import torch
 from tensordict import TensorDict
 from torchrl.data.replay_buffers.writers import TensorDictRoundRobinWriter
 
-from torchrl_devdagger.dagger import (
-    AlwaysQuery,
-    DAggerTrainer,
-    ExpertQueryTransform,
-    GPLearner,
-    LabelledReplayBuffer,
-    UncertaintyGate,
-)
+from builders import cartpole_gp, cartpole_trainer, compose, run_until
+from torchrl_devdagger.dagger import AlwaysQuery, GPLearner, LabelledReplayBuffer, UncertaintyGate
 from torchrl_devdagger.dagger.dataset import WHEN_FULL, LowestStdWriter
-from torchrl_devdagger.envs import make_cartpole_env
-from torchrl_devdagger.experts import PIDExpert
-from builders import compose, make_trainer, query_env, run_until
 from torchrl_devdagger.factories import make_dataset
-from torchrl_devdagger.modules import FeatureScaling, GPPolicy
 
 
 def _batch(steps, scales=None, queried=None):
@@ -152,39 +142,36 @@ def test_make_dataset_reads_when_full_and_the_recipes_keep_error():
         make_dataset({"cap": 3})
 
 
-def _gp(capacity=5000):
-    return GPPolicy(2, 1, feature=FeatureScaling([2, 3], [100.0, 10.0]), obs_shape=(4,), action_mapping="discrete", capacity=capacity)
-
-
 def test_gp_capacity_covers_the_cap_plus_one_refit_period():
-    assert GPLearner(_gp()).required_capacity(50, 30) == 80
-    assert GPLearner(_gp(), mirror=True).required_capacity(50, 30) == 160
-    assert GPLearner(_gp(), condition_online=False, mirror=True).required_capacity(50, 30) == 100
-    assert GPLearner(_gp(), mirror=True).required_capacity(1000, 30, total_labels=1000) == 2000  # uncapped runs
+    assert GPLearner(cartpole_gp()).required_capacity(50, 30) == 80
+    assert GPLearner(cartpole_gp(), mirror=True).required_capacity(50, 30) == 160
+    assert GPLearner(cartpole_gp(), condition_online=False, mirror=True).required_capacity(50, 30) == 100
+    assert GPLearner(cartpole_gp(), mirror=True).required_capacity(1000, 30, total_labels=1000) == 2000  # uncapped runs
     with pytest.raises(ValueError, match=r"novice.capacity=100 is too small.*novice.capacity >= 160"):
-        GPLearner(_gp(100), mirror=True).check_capacity(50, 30)
+        GPLearner(cartpole_gp(100), mirror=True).check_capacity(50, 30)
     with pytest.raises(ValueError, match=r"novice.capacity=100 is too small"):
         make_dataset({"max_size": 50, "when_full": "drop_oldest"}, total_frames=600,
-                     learner=GPLearner(_gp(100), mirror=True), labels_between_refits=30)
-    learner = GPLearner(_gp(6), mirror=True)
+                     learner=GPLearner(cartpole_gp(100), mirror=True), labels_between_refits=30)
+    learner = GPLearner(cartpole_gp(6), mirror=True)
     learner.condition(torch.randn(3, 4) * 0.05, torch.randn(3, 1))
     with pytest.raises(ValueError, match=r"holds 6 of novice.capacity=6 points and 2 more.*dataset.max_size"):
         learner.condition(torch.randn(1, 4) * 0.05, torch.randn(1, 1))
 
 
 # ------------------------------------------------------------------ long runs
-def _trainer(run_dir=None, *, when_full, frames=600, max_size=50, refit_every=30, gate=None, mirror=True, resume=False):
-    torch.manual_seed(0)
-    env = query_env(gate or AlwaysQuery())
-    learner = GPLearner(_gp(capacity=GPLearner(_gp(1), mirror=mirror).required_capacity(max_size, refit_every)), mirror=mirror)
+def _capped_run(run_dir=None, *, when_full, frames=600, max_size=50, refit_every=30, gate=None, resume=False):
+    """A mirrored GP novice sized for a ``max_size``-row dataset that evicts by ``when_full`` (AlwaysQuery by default)."""
+    learner = GPLearner(cartpole_gp(capacity=GPLearner(cartpole_gp(1), mirror=True).required_capacity(max_size, refit_every)),
+                        mirror=True)
     dataset = make_dataset({"max_size": max_size, "when_full": when_full}, total_frames=frames,
                            learner=learner, labels_between_refits=refit_every)
-    return make_trainer(env, learner, dataset, total_frames=frames, refit_every=refit_every, run_dir=run_dir, resume=resume)
+    return cartpole_trainer(run_dir, frames=frames, gate=AlwaysQuery() if gate is None else gate, learner=learner,
+                            dataset=dataset, refit_every=refit_every, resume=resume)
 
 
 @pytest.mark.parametrize("when_full", ["drop_oldest", "drop_lowest_std"])
 def test_a_capped_run_keeps_the_dataset_and_the_gp_bounded(when_full):
-    trainer = _trainer(when_full=when_full)
+    trainer = _capped_run(when_full=when_full)
     gp, dataset = trainer.learner.module, trainer.dataset
     assert gp.capacity == 160  # (50 rows + 30 labels between refits) x 2 (mirror)
     pointers = (gp.train_inputs.data_ptr(), gp.train_targets.data_ptr())
@@ -228,14 +215,14 @@ def test_a_capped_run_keeps_the_dataset_and_the_gp_bounded(when_full):
 @pytest.mark.parametrize("when_full", ["drop_oldest", "drop_lowest_std"])
 def test_resume_after_eviction_gives_the_same_dataset_and_novice(tmp_path, when_full):
     options = dict(when_full=when_full, frames=300, max_size=40, gate=UncertaintyGate(0.05))
-    reference = _trainer(tmp_path / "a", **options)
+    reference = _capped_run(tmp_path / "a", **options)
     reference.train()
     assert reference.dataset.evicted > 0, "the run must evict for this test to mean anything"
 
-    partial = run_until(_trainer(tmp_path / "b", **options), 180)  # an interrupted run: stops after 180 steps
+    partial = run_until(_capped_run(tmp_path / "b", **options), 180)  # an interrupted run: stops after 180 steps
     assert partial.dataset.evicted > 0
 
-    resumed = _trainer(tmp_path / "b", resume=True, **options)
+    resumed = _capped_run(tmp_path / "b", resume=True, **options)
     with warnings.catch_warnings():
         # the resumed dataset counts its evicted rows: no "The resumed dataset has received ..." warning
         warnings.filterwarnings("error", message="The resumed dataset has")

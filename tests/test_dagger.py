@@ -12,11 +12,8 @@ from torchrl_devdagger.dagger import (
     AlwaysQuery,
     BetaMixtureGate,
     CheckpointError,
-    DAggerTrainer,
-    ExpertQueryTransform,
     GPLearner,
     LabelledReplayBuffer,
-    MLPLearner,
     NeverQuery,
     RandomGate,
     UncertaintyGate,
@@ -24,11 +21,9 @@ from torchrl_devdagger.dagger import (
     load_checkpoint,
     make_gate,
 )
-from torchrl_devdagger.envs import make_cartpole_env
 from torchrl_devdagger.experts import PIDExpert
-from torchrl_devdagger.modules import FeatureScaling, GPPolicy
 
-from builders import make_trainer, query_env, reference_pid_labels, run_until
+from builders import cartpole_gp, cartpole_mlp, cartpole_trainer, query_env, reference_pid_labels, run_until
 
 
 # ------------------------------------------------------------------ stubs
@@ -67,10 +62,6 @@ class StubPolicy(TensorDictModuleBase):
         td.set("latent_prior_std", torch.ones(1))
         td.set("action", torch.zeros((), dtype=torch.long))
         return td
-
-
-def _gp():
-    return GPPolicy(2, 1, feature=FeatureScaling([2, 3], [100.0, 10.0]), obs_shape=(4,), action_mapping="discrete")
 
 
 # ------------------------------------------------------------------ gates
@@ -138,19 +129,14 @@ def test_gate_options_are_checked(name, options, field):
 
 
 # ------------------------------------------------------------------ transform
-def _gated_env(gate, expert=None, **kwargs):
-    env = make_cartpole_env(max_steps=100, seed=1)
-    env.append_transform(ExpertQueryTransform(expert or StubExpert(), gate, **kwargs))
-    return env
-
-
+# The transform's envs: seed 1, the StubExpert unless a test needs another.
 def test_transform_passes_check_env_specs():
-    check_env_specs(_gated_env(UncertaintyGate(0.7)), seed=0)
+    check_env_specs(query_env(UncertaintyGate(0.7), StubExpert(), seed=1), seed=0)
 
 
 def test_transform_queries_where_std_exceeds_threshold_and_executes_the_expert():
     scales = [0.9, 0.1, 0.1, 0.9, 0.1]  # prior std 1, alpha 0.7: query on steps 0 and 3 of 5
-    env = _gated_env(UncertaintyGate(0.7))
+    env = query_env(UncertaintyGate(0.7), StubExpert(), seed=1)
     data = env.rollout(40, StubPolicy(scales), break_when_any_done=False)
     queried = data["next", "expert_queried"].squeeze(-1)
     expected = torch.tensor([scales[t % 5] > 0.7 for t in range(data.shape[0])])
@@ -167,7 +153,7 @@ def test_transform_queries_where_std_exceeds_threshold_and_executes_the_expert()
 
 
 def test_execute_expert_false_labels_without_taking_over():
-    env = _gated_env(AlwaysQuery(), execute_expert=False)
+    env = query_env(AlwaysQuery(), StubExpert(), seed=1, query_options={"execute_expert": False})
     data = env.rollout(30, StubPolicy([0.9]), break_when_any_done=False)
     assert data["next", "expert_queried"].all()
     assert not data["next", "expert_executed"].any()
@@ -175,7 +161,7 @@ def test_execute_expert_false_labels_without_taking_over():
 
 
 def test_beta_mixture_takeover_is_honoured_without_execute_expert():
-    env = _gated_env(BetaMixtureGate(1.0), execute_expert=False)  # beta = 1 forever
+    env = query_env(BetaMixtureGate(1.0), StubExpert(), seed=1, query_options={"execute_expert": False})  # beta = 1 forever
     data = env.rollout(20, StubPolicy([0.1]), break_when_any_done=False)
     assert data["next", "expert_executed"].all()
 
@@ -183,14 +169,14 @@ def test_beta_mixture_takeover_is_honoured_without_execute_expert():
 def test_on_label_sees_each_label_once_and_expert_runs_every_step():
     seen = []
     expert = StubExpert()
-    env = _gated_env(UncertaintyGate(0.7), expert=expert, on_label=lambda states, labels: seen.append(labels))
+    env = query_env(UncertaintyGate(0.7), expert, seed=1, query_options={"on_label": lambda states, labels: seen.append(labels)})
     data = env.rollout(50, StubPolicy([0.9, 0.1, 0.1]), break_when_any_done=False)
     assert sum(len(x) for x in seen) == int(data["next", "expert_queried"].sum())
     assert expert.calls == data.shape[0], "the expert must run on every step, queried or not"
 
 
 def test_pid_labels_are_right_under_sparse_gating():
-    env = _gated_env(RandomGate(0.1, seed=4), expert=PIDExpert())
+    env = query_env(RandomGate(0.1, seed=4), PIDExpert(), seed=1)
     data = env.rollout(300, StubPolicy([0.1]), break_when_any_done=False)
     thetas = data["observation"][:, 2].numpy()
     starts = (data["step_count"].squeeze(-1) == 0).numpy()
@@ -258,17 +244,16 @@ def test_dataset_refuses_non_finite_and_overflow():
 
 
 # ------------------------------------------------------------------ trainer
-def _trainer(run_dir=None, *, frames=300, gate=None, learner=None, resume=False, expert=None, refit_every=30):
-    torch.manual_seed(0)
-    return make_trainer(query_env(gate, expert), learner or GPLearner(_gp()), LabelledReplayBuffer(1000), total_frames=frames,
-                        refit_every=refit_every, run_dir=run_dir, resume=resume)
-
-
 def test_trainer_devdagger_asks_less_than_it_collects(tmp_path):
-    trainer = _trainer(tmp_path, frames=300)
+    trainer = cartpole_trainer(tmp_path, frames=300)
     result = trainer.train()
     assert result.frames == 300
-    assert 0 < result.expert_labels < 150
+    # Seed 0 labels 18 of 300 steps (8, 1, 6, 3, then none in the last 6 batches of 30): the gate asks while the
+    # novice is unsure, on a few % of the steps in all, and stops once the refitted novice knows the states it visits.
+    batches = result.labels_per_batch
+    assert batches[0] > 0, "the prior novice is unsure of everything: the first batch must ask"
+    assert sum(batches) == result.expert_labels <= 0.1 * result.frames, batches
+    assert sum(batches[len(batches) // 2:]) <= 3, f"the last 150 steps should ask on under 2 % of them: {batches}"
     assert len(trainer.dataset) == result.expert_labels
     assert trainer.learner.module.n_data == result.expert_labels
     assert result.refits >= 1 and len(result.thresholds) == 10  # batches of gcd(30, 300) = 30 steps
@@ -277,7 +262,7 @@ def test_trainer_devdagger_asks_less_than_it_collects(tmp_path):
 
 
 def test_threshold_follows_each_refit():
-    trainer = _trainer(frames=240, gate=UncertaintyGate(0.7))
+    trainer = cartpole_trainer(frames=240, gate=UncertaintyGate(0.7))
     seen = []
     original = trainer.store
 
@@ -294,8 +279,8 @@ def test_threshold_follows_each_refit():
 
 
 def test_mlp_learner_learns_the_expert():
-    learner = MLPLearner(2, 1, feature=FeatureScaling([2, 3], [100.0, 10.0]), epochs=200)
-    trainer = _trainer(frames=200, gate=AlwaysQuery(), learner=learner, refit_every=200)
+    learner = cartpole_mlp(epochs=200)
+    trainer = cartpole_trainer(frames=200, gate=AlwaysQuery(), learner=learner, refit_every=200)
     trainer.train()
     x, y = trainer.dataset.inputs_and_labels()
     prediction = learner.policy(TensorDict(observation=x, batch_size=[len(x)]))["loc"]
@@ -304,13 +289,13 @@ def test_mlp_learner_learns_the_expert():
 
 
 def test_resume_gives_the_same_dataset_and_novice(tmp_path):
-    reference = _trainer(tmp_path / "a", frames=420)
+    reference = cartpole_trainer(tmp_path / "a", frames=420)
     reference.train()
 
-    partial = run_until(_trainer(tmp_path / "b", frames=420), 240)  # an interrupted run: stops after 240 steps
+    partial = run_until(cartpole_trainer(tmp_path / "b", frames=420), 240)  # an interrupted run: stops after 240 steps
     assert 0 < partial.result.frames < 420
 
-    resumed = _trainer(tmp_path / "b", frames=420, resume=True)
+    resumed = cartpole_trainer(tmp_path / "b", frames=420, resume=True)
     resumed.train()
     assert resumed.result.frames == 420
     assert resumed.result.expert_labels == reference.result.expert_labels
@@ -335,7 +320,7 @@ class FailingExpert(PIDExpert):
 
 
 def test_an_expert_that_raises_stops_the_run_keeping_the_checkpoint(tmp_path):
-    trainer = _trainer(tmp_path, frames=300, expert=FailingExpert(fail_at_call=200))
+    trainer = cartpole_trainer(tmp_path, frames=300, expert=FailingExpert(fail_at_call=200))
     with pytest.raises(RuntimeError, match="expert unavailable"):
         trainer.train()
     state, _ = load_checkpoint(tmp_path)
@@ -344,7 +329,7 @@ def test_an_expert_that_raises_stops_the_run_keeping_the_checkpoint(tmp_path):
 
 
 def test_corrupted_checkpoint_falls_back_to_the_previous_one(tmp_path):
-    _trainer(tmp_path, frames=300).train()
+    cartpole_trainer(tmp_path, frames=300).train()
     (tmp_path / "checkpoint" / "checkpoint.pt").write_bytes(b"not a checkpoint")
     with pytest.warns(UserWarning, match="previous checkpoint"):
         state, path = load_checkpoint(tmp_path)
@@ -355,8 +340,8 @@ def test_corrupted_checkpoint_falls_back_to_the_previous_one(tmp_path):
 
 
 def test_mirror_labels_double_the_gp_data_not_the_dataset():
-    learner = GPLearner(_gp(), mirror=True)
-    trainer = _trainer(frames=120, gate=AlwaysQuery(), learner=learner, refit_every=60)
+    learner = GPLearner(cartpole_gp(), mirror=True)
+    trainer = cartpole_trainer(frames=120, gate=AlwaysQuery(), learner=learner, refit_every=60)
     result = trainer.train()
     assert len(trainer.dataset) == result.expert_labels == 120
     assert learner.module.n_data == 240
@@ -367,7 +352,7 @@ def test_mirror_labels_double_the_gp_data_not_the_dataset():
 
 def test_warmup_gate_forces_the_first_steps_and_counts_them_apart():
     inner = UncertaintyGate(0.7)
-    env = _gated_env(WarmupGate(inner, steps=5))
+    env = query_env(WarmupGate(inner, steps=5), StubExpert(), seed=1)
     data = env.rollout(20, StubPolicy([0.1, 0.9]), break_when_any_done=False)  # inner queries every other step
     queried = data["next", "expert_queried"].squeeze(-1)
     forced = data["next", "expert_forced"].squeeze(-1)
@@ -375,6 +360,6 @@ def test_warmup_gate_forces_the_first_steps_and_counts_them_apart():
     assert forced[:5].tolist() == [True, False, True, False, True]  # forced only where the rule would not ask
     assert not forced[5:].any()
     assert queried[5:].tolist() == [t % 2 == 1 for t in range(5, 20)]
-    trainer = _trainer(frames=120, gate=WarmupGate(UncertaintyGate(0.7), steps=20))
+    trainer = cartpole_trainer(frames=120, gate=WarmupGate(UncertaintyGate(0.7), steps=20))
     result = trainer.train()
     assert 0 < result.forced_labels <= 20 <= result.expert_labels

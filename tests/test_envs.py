@@ -200,6 +200,7 @@ def _replay(actions):
     return lambda td: td.set("action", next(it))
 
 
+@pytest.mark.slow
 def test_serial_and_parallel_envs():
     factory = functools.partial(make_cartpole_env, from_pixels=True, frame_size=16, max_steps=20)
     serial = SerialEnv(2, factory)

@@ -75,7 +75,7 @@ def test_pid_labels_identical_for_dense_and_sparse_queries():
 
 
 def test_pid_called_only_when_queried_is_wrong():
-    """The authors' bug (PROTOCOLS.md defect 3): a PID advanced only on queries gives other labels."""
+    """The authors' bug (docs/results.md, "A PID advanced only on queries"): such a PID gives other labels."""
     env = make_cartpole_env(seed=3, max_steps=60)
     thetas, starts, _ = _drive(env, 200, seed=9, labeller=PIDExpert(), query_prob=1.0)
     reference = reference_pid_labels(thetas, starts)

@@ -12,14 +12,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_devdagger.dagger import (
-    AlwaysQuery,
-    DAggerTrainer,
-    ExpertQueryTransform,
-    GPLearner,
-    LabelledReplayBuffer,
-    UncertaintyGate,
-)
+from torchrl_devdagger.dagger import AlwaysQuery, ExpertQueryTransform, find_transform
 from torchrl_devdagger.envs import (
     NonFiniteGuard,
     NonFiniteObservationError,
@@ -28,11 +21,9 @@ from torchrl_devdagger.envs import (
     make_env,
 )
 from torchrl_devdagger.experts import ExpertUnavailableError, PIDExpert, RetryingExpert
-from builders import cartpole_gp, compose, make_trainer
+from builders import cartpole_trainer, compose, make_trainer, query_env
 from torchrl_devdagger.config import EnvConfig
 from torchrl_devdagger.factories import make_expert
-from torchrl_devdagger.modules import FeatureScaling, GPPolicy
-
 
 
 # ------------------------------------------------------------------ non-finite observations
@@ -69,10 +60,10 @@ def _guard(env) -> tuple[int, NonFiniteGuard]:
     raise AssertionError("make_cartpole_env should always carry a NonFiniteGuard")
 
 
-def _env_with_fault(at_step: int, value: float = float("nan"), once: bool = False, **options):
-    env = make_cartpole_env(max_steps=100, seed=0, **options)
+def _with_fault(env, at_step: int, value: float = float("nan"), once: bool = False):
+    """``env`` with an :class:`InjectNonFinite` just before its guard; returns it and the guard."""
     index, guard = _guard(env)
-    env.insert_transform(index, InjectNonFinite(at_step, value, once=once))  # just before the guard
+    env.insert_transform(index, InjectNonFinite(at_step, value, once=once))
     return env, guard
 
 
@@ -90,7 +81,7 @@ def test_the_guard_is_on_by_default_and_before_whatever_reads_the_state():
 
 @pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf")])
 def test_a_non_finite_state_stops_the_rollout_naming_the_key_and_the_step(value):
-    env, _ = _env_with_fault(at_step=7, value=value)
+    env, _ = _with_fault(make_cartpole_env(max_steps=100, seed=0), at_step=7, value=value)
     with pytest.raises(NonFiniteObservationError, match=r"'observation' at step_count=\[7\].*env.on_nonfinite=skip_episode") as info:
         env.rollout(50, PIDExpert())
     assert isinstance(info.value, ValueError)
@@ -108,7 +99,7 @@ def test_a_clean_rollout_is_unchanged_by_the_guard():
 
 
 def test_skip_episode_ends_the_episode_with_finite_values_and_flags_it():
-    env, guard = _env_with_fault(at_step=7, once=True, on_nonfinite="skip_episode")
+    env, guard = _with_fault(make_cartpole_env(max_steps=100, seed=0, on_nonfinite="skip_episode"), at_step=7, once=True)
     check_env_specs(make_cartpole_env(on_nonfinite="skip_episode"), seed=0)
     with pytest.warns(RuntimeWarning, match=r"step_count=\[7\]"):
         data = env.rollout(30, PIDExpert(), break_when_any_done=False)
@@ -125,8 +116,8 @@ def test_skip_episode_ends_the_episode_with_finite_values_and_flags_it():
 
 def test_skip_episode_on_pixels_renders_the_last_finite_state():
     # RenderFrames refuses nan states: the guard must clean the state before it draws the frame.
-    env, _ = _env_with_fault(at_step=5, once=True, on_nonfinite="skip_episode", from_pixels=True,
-                             renderer="fast", frame_size=16, frames=2)
+    env, _ = _with_fault(make_cartpole_env(max_steps=100, seed=0, on_nonfinite="skip_episode", from_pixels=True,
+                                           renderer="fast", frame_size=16, frames=2), at_step=5, once=True)
     with pytest.warns(RuntimeWarning):
         data = env.rollout(12, PIDExpert(), break_when_any_done=False)
     assert data["next", "nonfinite"][4].item()
@@ -168,10 +159,8 @@ def test_env_on_nonfinite_is_a_checked_config_field():
 
 def _faulty_trainer(on_nonfinite: str, frames: int = 120):
     torch.manual_seed(0)
-    env, guard = _env_with_fault(at_step=20, value=float("inf"), on_nonfinite=on_nonfinite)  # every episode
-    env.append_transform(ExpertQueryTransform(PIDExpert(), UncertaintyGate(0.7)))
-    trainer = make_trainer(env, GPLearner(cartpole_gp()), LabelledReplayBuffer(1000), total_frames=frames, refit_every=30)
-    return trainer, guard
+    env, guard = _with_fault(query_env(on_nonfinite=on_nonfinite), at_step=20, value=float("inf"))  # every episode
+    return make_trainer(env, total_frames=frames, refit_every=30), guard  # the cart-pole GP, a 1000-row dataset
 
 
 def test_a_trainer_run_stops_at_a_non_finite_state_by_default():
@@ -274,9 +263,7 @@ def test_retries_after_a_timeout_give_the_same_labels_and_undo_the_late_attempt(
 def test_in_an_env_retried_labels_equal_those_of_a_reliable_expert():
     def labels(expert):
         torch.manual_seed(0)
-        env = make_cartpole_env(max_steps=100, seed=0)
-        env.append_transform(ExpertQueryTransform(expert, AlwaysQuery()))
-        return env.rollout(40)
+        return query_env(AlwaysQuery(), expert).rollout(40)
 
     reference = labels(PIDExpert())
     retried = labels(RetryingExpert(FlakyPID(k=1), retries=1))
@@ -374,11 +361,9 @@ class DiesAt(PIDExpert):
 
 def _failing_env(on_expert_failure="stop", at=10):
     torch.manual_seed(0)
-    env = make_cartpole_env(max_steps=100, seed=0)
     inner = DiesAt(at)
-    query = ExpertQueryTransform(RetryingExpert(inner, retries=1), AlwaysQuery(), on_expert_failure=on_expert_failure)
-    env.append_transform(query)
-    return env, query, inner
+    env = query_env(AlwaysQuery(), RetryingExpert(inner, retries=1), query_options={"on_expert_failure": on_expert_failure})
+    return env, find_transform(env, ExpertQueryTransform), inner
 
 
 def test_when_the_expert_gives_up_the_step_is_flagged_and_querying_stops():
@@ -386,9 +371,7 @@ def test_when_the_expert_gives_up_the_step_is_flagged_and_querying_stops():
     check_env_specs(env, seed=0)
     env, query, inner = _failing_env()
     torch.manual_seed(0)
-    reference_env = make_cartpole_env(max_steps=100, seed=0)
-    reference_env.append_transform(ExpertQueryTransform(PIDExpert(), AlwaysQuery()))
-    reference = reference_env.rollout(10)
+    reference = query_env(AlwaysQuery()).rollout(10)
     with pytest.warns(RuntimeWarning, match="expert is unavailable"):
         data = env.rollout(30, break_when_any_done=False)  # a new episode too: still no query
     assert data.shape[0] == 30 and (data["step_count"][1:] < data["step_count"][:-1]).any()
@@ -409,8 +392,7 @@ def test_on_expert_failure_raise_propagates_and_other_errors_always_do():
     with pytest.raises(ExpertUnavailableError, match="expert host down"):
         env.rollout(30)
     torch.manual_seed(0)
-    env = make_cartpole_env(max_steps=100, seed=0)
-    env.append_transform(ExpertQueryTransform(DiesAt(5), AlwaysQuery()))  # unwrapped: a plain error
+    env = query_env(AlwaysQuery(), DiesAt(5))  # unwrapped: a plain error
     with pytest.raises(ConnectionError):
         env.rollout(30)
     with pytest.raises(ValueError, match="on_expert_failure='ignore'.*'stop', 'raise'"):
@@ -421,12 +403,8 @@ def test_on_expert_failure_raise_propagates_and_other_errors_always_do():
 def test_a_trainer_run_whose_expert_gives_up_stops_with_a_checkpoint_of_every_label(tmp_path):
     from torchrl_devdagger.dagger import load_checkpoint
 
-    torch.manual_seed(0)
-    env = make_cartpole_env(max_steps=100, seed=0)
     inner = DiesAt(45)  # the first episode lasts 100 steps under AlwaysQuery: the expert dies at step 45
-    env.append_transform(ExpertQueryTransform(RetryingExpert(inner, retries=2), AlwaysQuery()))
-    trainer = make_trainer(env, GPLearner(cartpole_gp()), LabelledReplayBuffer(1000), total_frames=300, refit_every=30,
-                           run_dir=tmp_path)
+    trainer = cartpole_trainer(tmp_path, frames=300, gate=AlwaysQuery(), expert=RetryingExpert(inner, retries=2))
     with pytest.warns(RuntimeWarning, match="expert is unavailable"), \
             pytest.raises(ExpertUnavailableError, match="expert host down") as caught:
         trainer.train()
@@ -435,9 +413,7 @@ def test_a_trainer_run_whose_expert_gives_up_stops_with_a_checkpoint_of_every_la
     assert trainer.result.expert_labels == len(trainer.dataset) == 45
     state, _ = load_checkpoint(tmp_path)
     assert state["result"]["expert_labels"] == 45 and state["result"]["frames"] == trainer.result.frames == 60
-    resumed = make_trainer(make_cartpole_env(max_steps=100, seed=0).append_transform(
-        ExpertQueryTransform(PIDExpert(), AlwaysQuery())), GPLearner(cartpole_gp()), LabelledReplayBuffer(1000),
-        total_frames=300, refit_every=30, run_dir=tmp_path, resume=True)
+    resumed = make_trainer(query_env(AlwaysQuery()), total_frames=300, refit_every=30, run_dir=tmp_path, resume=True)
     result = resumed.train()
     assert result.frames == 300 and result.expert_labels == 45 + 240
     steps = resumed.dataset[:]["collection_step"].tolist()

@@ -12,7 +12,6 @@ from torchrl.envs import SerialEnv, TransformedEnv
 
 from torchrl_devdagger.dagger import (
     BetaMixtureGate,
-    DAggerTrainer,
     ExpertQueryTransform,
     FleetGate,
     GPLearner,
@@ -27,9 +26,8 @@ from torchrl_devdagger.config import RecipeConfig, collection_batch
 from torchrl_devdagger.envs import make_cartpole_env
 from torchrl_devdagger.experts import PIDExpert
 from torchrl_devdagger.factories import make_gate, training_env_seeds
-from torchrl_devdagger.modules import FeatureScaling, GPPolicy
 
-from builders import cartpole_gp, compose, make_trainer, reference_pid_labels, run_recipe
+from builders import QUICK, cartpole_gp, make_trainer, recipe_cfg, reference_pid_labels, run_recipe
 
 
 def _step(std, prior=None):
@@ -135,11 +133,6 @@ def test_gate_config_wraps_warmup_outside_the_fleet():
 
 
 # ------------------------------------------------------------------ config checks
-def _cfg(*overrides):
-    return compose("devdagger", ["protocol=paper", "diagnostics.episodes=0", "logger=none", "progress=false",
-                                 "protocol.eval_episodes=2", *overrides])
-
-
 @pytest.mark.parametrize("overrides,field", [
     (["collector.num_envs=0"], "collector.num_envs"),
     (["collector.num_envs=1001"], "collector.num_envs"),
@@ -149,7 +142,7 @@ def _cfg(*overrides):
 ])
 def test_fleet_config_errors(overrides, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):
-        RecipeConfig.from_dict(_cfg(*overrides))
+        RecipeConfig.from_dict(recipe_cfg(*overrides, base=QUICK))
 
 
 def test_collection_batch_is_whole_collection_steps():
@@ -194,9 +187,9 @@ def test_a_batch_of_one_env_trains_as_the_single_env():
 
 
 def test_single_env_runs_are_unchanged_by_the_fleet_options(tmp_path):
-    base = run_recipe(_cfg("collector.total_frames=60", "evaluation.baselines=false"), tmp_path / "default")
-    explicit = run_recipe(_cfg("collector.total_frames=60", "evaluation.baselines=false", "collector.num_envs=1",
-                               "gate.fleet_budget=1"), tmp_path / "fleet_of_one")
+    base = run_recipe(recipe_cfg("evaluation.baselines=false"), tmp_path / "default")  # TINY: 60 steps
+    explicit = run_recipe(recipe_cfg("evaluation.baselines=false", "collector.num_envs=1", "gate.fleet_budget=1"),
+                          tmp_path / "fleet_of_one")
     for key in ("labels_per_batch", "episode_lengths", "expert_steps", "context_switches", "refits"):
         assert explicit["train"][key] == base["train"][key], key
     assert explicit["expert_labels"] == base["expert_labels"] > 0
@@ -206,7 +199,8 @@ def test_single_env_runs_are_unchanged_by_the_fleet_options(tmp_path):
 
 def test_devdagger_recipe_with_eight_envs_and_a_budget_of_one(tmp_path):
     warmup = 5
-    cfg = _cfg("collector.num_envs=8", "gate.fleet_budget=1", "collector.total_frames=160", f"gate.warmup_steps={warmup}")
+    cfg = recipe_cfg("collector.num_envs=8", "gate.fleet_budget=1", "collector.total_frames=160", f"gate.warmup_steps={warmup}",
+                     base=QUICK)
     results = run_recipe(cfg, tmp_path)
     on_disk = json.loads((tmp_path / "results.json").read_text())
     train = on_disk["train"]

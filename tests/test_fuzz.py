@@ -1,7 +1,9 @@
 """Property-based tests (hypothesis): GPPolicy on hostile inputs, and the recipe configs through the factories.
 
-Every case ends in a finite result or a clear ``ValueError``/``TypeError`` (naming what is wrong), never an
-uncaught error from torch's internals or a silent nan/inf in ``loc``/``scale``. The examples are derandomized
+Every call on clean inputs succeeds with a finite result (or is refused for a reason the policy's state explains:
+no data to fit yet, predictions beyond the query's dtype); a call on bad inputs ends in a finite result or a
+``ValueError``/``TypeError`` naming the bad argument and what is wrong with it; never an uncaught error from
+torch's internals or a silent nan/inf in ``loc``/``scale``. The examples are derandomized
 (reproducible), and sized for the whole file to run in well under a minute on 2 busy cores.
 """
 from __future__ import annotations
@@ -16,7 +18,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from tensordict import TensorDict
 
-from builders import compose
+from builders import QUIET, recipe_cfg
 from torchrl_devdagger import factories as F
 from torchrl_devdagger.config import EvaluationConfig, ProtocolConfig, RecipeConfig
 from torchrl_devdagger.modules import GPPolicy
@@ -37,7 +39,8 @@ def _quiet():
 # ------------------------------------------------------------------ GPPolicy inputs
 @st.composite
 def tensors(draw, n: int, dim: int, *, bad_shapes: bool = True, dtypes=DTYPES):
-    """``[n, dim]`` tensors of any dtype and scale, sometimes misshapen, with constant columns and nan/inf."""
+    """``(tensor, problem)``: ``[n, dim]`` tensors of any dtype and scale, sometimes misshapen, with constant columns
+    and nan/inf; ``problem`` is what is wrong with the tensor (a tuple of ``"shape"``, ``"non-finite"``), None for a clean one."""
     kinds = ["ok"] * 5 + (["1d", "3d", "scalar", "wrong_last"] if bad_shapes else [])
     kind = draw(st.sampled_from(kinds))
     shape = {
@@ -54,23 +57,71 @@ def tensors(draw, n: int, dim: int, *, bad_shapes: bool = True, dtypes=DTYPES):
     if special is not None and x.numel():
         x.view(-1)[draw(st.integers(0, x.numel() - 1))] = special
     if dtype.is_floating_point:
-        return x.to(dtype)
-    if dtype == torch.bool:
-        return x > 0
-    return torch.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0).clamp(-(2**31) + 1, 2**31 - 1).to(dtype)
+        value = x.to(dtype)
+    elif dtype == torch.bool:
+        value = x > 0
+    else:
+        value = torch.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0).clamp(-(2**31) + 1, 2**31 - 1).to(dtype)
+    problems = ("shape",) if kind != "ok" else ()
+    if value.is_floating_point() and not torch.isfinite(value).all():  # a nan/inf drawn, or a scale beyond the dtype
+        problems += ("non-finite",)
+    return value, problems or None
 
 
-def _attempt(fn):
-    """``(result, None)``, or ``(None, error)`` for the errors a caller is promised; anything else propagates."""
+# How a refusal says what is wrong, per problem.
+SAYS = {"shape": ("shape", "scalar"), "non-finite": ("non-finite",), "overflow": ("overflow",), "magnitude": ("magnitude",)}
+FLOAT32_MAX = torch.finfo(torch.float32).max
+
+
+def _data_problems(X, x_problem, Y, y_problem) -> dict[str, tuple[str, ...]]:
+    """What is wrong with ``set_data``/``extend``'s ``(X, Y)``: the drawn problems, and values the policy cannot hold
+    (observations beyond its float32 storage, targets beyond what float64 can square)."""
+    problems = {}
+    if x_problem is not None:
+        problems["X"] = x_problem
+    elif X.is_floating_point() and X.numel() and X.double().abs().max() > FLOAT32_MAX:
+        problems["X"] = ("overflow",)
+    if y_problem is not None:
+        problems["Y"] = y_problem
+    elif Y.numel() and Y.double().abs().max() > 1e150:
+        problems["Y"] = ("magnitude",)
+    return problems
+
+
+def _attempt(fn, problems: dict[str, tuple[str, ...]], allowed: tuple[type, str] | None = None):
+    """``(result, None)`` or ``(None, error)``.
+
+    ``problems``: what is wrong with the call's inputs (argument as the messages name it -> keys of ``SAYS``; a
+    message naming any one will do), empty for a clean call. A clean call must succeed, but for ``allowed``:
+    ``(error type, message part)``, a refusal the policy's state explains. A bad call may succeed (a caller checks
+    the result) or raise a ``ValueError`` or ``TypeError`` whose message names a bad argument and what is wrong
+    with it; any other error propagates.
+    """
     try:
         return fn(), None
-    except (ValueError, TypeError) as err:
-        assert str(err), "an error without a message"
-        return None, err
-    except RuntimeError as err:  # the one documented RuntimeError: fit() without data
-        if "no training data" not in str(err):
+    except (ValueError, TypeError, RuntimeError) as err:
+        message = str(err)
+        if allowed is not None and isinstance(err, allowed[0]) and allowed[1] in message:
+            return None, err
+        if not problems:
+            raise AssertionError(f"a call on clean inputs raised {type(err).__name__}: {message}") from err
+        if isinstance(err, RuntimeError):
             raise
+        assert any(name in message and any(word in message for problem in named for word in SAYS[problem])
+                   for name, named in problems.items()), (
+            f"the message does not name what is wrong ({problems}): {message}")
         return None, err
+
+
+def _fit(policy):
+    """``policy.fit()``: it must succeed, or be refused for want of data."""
+    return _attempt(policy.fit, {}, allowed=(RuntimeError, "no training data") if policy.n_data == 0 else None)
+
+
+def _too_big_for(x: torch.Tensor) -> tuple[type, str] | None:
+    """A prediction's allowed refusal: its values (in the targets' units) may not fit in a low-precision output dtype."""
+    dtype = x.dtype if x.is_floating_point() else torch.get_default_dtype()
+    return None if dtype == torch.float64 else (ValueError, f"do not fit in {dtype}")
 
 
 def _check_prediction(policy: GPPolicy, x: torch.Tensor, loc, scale, latent) -> None:
@@ -92,27 +143,28 @@ def test_gp_policy_calls_end_finite_or_in_a_clear_error(data):
     mean = data.draw(st.sampled_from(["constant", "linear"]), "mean")
     n = data.draw(st.sampled_from([0, 1, 2, 7, 25]), "n")
     policy = GPPolicy(d, m, mean=mean, capacity=40, fit_iterations=15, warm_fit_iterations=5)
-    X, Y = data.draw(tensors(n, d), "X"), data.draw(tensors(n, m), "Y")
+    (X, x_problem), (Y, y_problem) = data.draw(tensors(n, d), "X"), data.draw(tensors(n, m), "Y")
     if m == 1 and Y.ndim == 2 and Y.shape[1] == 1 and data.draw(st.booleans(), "flat Y"):
-        Y = Y[:, 0]
-    _attempt(lambda: policy.set_data(X, Y))
-    _attempt(policy.fit)
+        Y = Y[:, 0]  # [n] targets for one action dim: as clean as [n, 1]
+    _attempt(lambda: policy.set_data(X, Y), _data_problems(X, x_problem, Y, y_problem))
+    _fit(policy)
     for step in range(2):
-        query = data.draw(tensors(data.draw(st.sampled_from([0, 1, 5]), "queries"), d, dtypes=QUERY_DTYPES), "query")
+        query, problem = data.draw(tensors(data.draw(st.sampled_from([0, 1, 5]), "queries"), d, dtypes=QUERY_DTYPES), "query")
         if query.ndim == 2 and data.draw(st.booleans(), "extra batch dim"):
             query = query.reshape(1, *query.shape)
-        out, _ = _attempt(lambda: policy.predict(query))
+        out, _ = _attempt(lambda: policy.predict(query), {"'x'": problem} if problem else {}, allowed=_too_big_for(query))
         if out is not None:
             _check_prediction(policy, query, *out)
         if query.ndim >= 1:
             td = TensorDict(observation=query, batch_size=query.shape[:-1])
-            out, _ = _attempt(lambda: policy(td))
+            out, _ = _attempt(lambda: policy(td), {"'observation'": problem} if problem else {}, allowed=_too_big_for(query))
             if out is not None:
                 _check_prediction(policy, query, out["loc"], out["scale"], out["latent_scale"])
                 assert torch.isfinite(out["prior_std"]).all()
         k = data.draw(st.sampled_from([0, 1, 4]), "extend rows")
-        _attempt(lambda: policy.extend(data.draw(tensors(k, d), "X2"), data.draw(tensors(k, m), "Y2")))
-        _attempt(policy.fit)
+        (X2, x_problem), (Y2, y_problem) = data.draw(tensors(k, d), "X2"), data.draw(tensors(k, m), "Y2")
+        _attempt(lambda: policy.extend(X2, Y2), _data_problems(X2, x_problem, Y2, y_problem))
+        _fit(policy)
     # whatever happened, the policy still answers a clean query (float64: its targets may exceed float32)
     clean = torch.randn(3, d, dtype=torch.float64)
     _check_prediction(policy, clean, *policy.predict(clean))
@@ -151,8 +203,10 @@ def test_fits_on_huge_and_tiny_scales_are_finite_and_scale_free_or_refused(ex, e
         torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-4 * float(expected[1].abs().max()))
     # float32 observations: the outputs follow their dtype, or the call says why they cannot
     query32 = (query * sx).float()
-    out, err = _attempt(lambda: policy.predict(query32))
-    if not torch.isfinite(query32).all():  # the inputs themselves overflow float32
+    overflow = not torch.isfinite(query32).all()
+    out, err = _attempt(lambda: policy.predict(query32), {"'x'": ("non-finite",)} if overflow else {},
+                        allowed=(ValueError, "do not fit in torch.float32") if sy > 1e50 else None)
+    if overflow:  # the inputs themselves overflow float32
         assert isinstance(err, ValueError) and "non-finite" in str(err)
     elif sy > 1e50:  # the predictions (in the targets' units) do not fit in float32
         assert isinstance(err, ValueError) and "do not fit in torch.float32" in str(err)
@@ -175,7 +229,9 @@ def test_low_precision_outputs_never_overflow_silently(ey, dtype, n, seed):
     policy.set_data(X, 10.0**ey * (1 + torch.rand(n, generator=generator, dtype=torch.float64)))
     policy.fit()
     query = torch.randn(4, 2, generator=generator).to(dtype)
-    out, err = _attempt(lambda: policy(TensorDict(observation=query, batch_size=[4])))
+    fits = 10.0**ey < 0.5 * torch.finfo(dtype).max  # the mean is 10**ey..2*10**ey
+    out, err = _attempt(lambda: policy(TensorDict(observation=query, batch_size=[4])), {},
+                        allowed=None if fits else (ValueError, f"do not fit in {dtype}"))
     if 2 * 10.0**ey > torch.finfo(dtype).max:  # the mean is 10**ey..2*10**ey: it cannot fit in the dtype
         assert isinstance(err, ValueError) and f"do not fit in {dtype}" in str(err)
     elif 10.0**ey < 0.5 * torch.finfo(dtype).max:
@@ -222,13 +278,9 @@ BASES = {
 EXCLUDED: set[tuple[str, str]] = set()
 
 
-def _compose(overrides):
-    return compose("devdagger", ["logger=none", "progress=false", *overrides])
-
-
 @pytest.fixture(scope="module")
 def bases():
-    configs = {name: _compose(overrides) for name, overrides in BASES.items()}
+    configs = {name: recipe_cfg(*overrides, base=QUIET) for name, overrides in BASES.items()}
     for cfg in configs.values():
         _build(cfg)  # each base passes as it is
     return configs

@@ -22,12 +22,13 @@ import pytest
 import torch
 from torchrl.data import TensorDictReplayBuffer
 
-from builders import cartpole_gp, make_trainer, query_env, run_script
-from torchrl_devdagger.dagger import AlwaysQuery, CheckpointError, GPLearner, LabelledReplayBuffer, MLPLearner, load_checkpoint
+from builders import cartpole_gp, cartpole_mlp, cartpole_trainer, run_script
+from torchrl_devdagger.dagger import AlwaysQuery, CheckpointError, LabelledReplayBuffer, load_checkpoint
 from torchrl_devdagger.dagger.checkpoint import UnsafeCheckpointError
-from torchrl_devdagger.modules import FeatureScaling, GPPolicy
+from torchrl_devdagger.modules import GPPolicy
 
 FRAMES = 90  # checkpoints at 30, 60 and 90 frames: checkpoint/ and checkpoint.prev/ both exist
+RUN = {"frames": FRAMES, "dataset_size": FRAMES}  # the runs spoiled here (a label each step: AlwaysQuery)
 
 
 class Payload:
@@ -40,16 +41,10 @@ class Payload:
         return exec, (f"import pathlib; pathlib.Path({self.marker!r}).touch()",)
 
 
-def _trainer(run_dir, *, learner=None, resume=False):
-    torch.manual_seed(0)
-    return make_trainer(query_env(AlwaysQuery()), learner or GPLearner(cartpole_gp()), LabelledReplayBuffer(FRAMES),
-                        total_frames=FRAMES, refit_every=30, run_dir=run_dir, resume=resume)
-
-
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("hostile") / "run"
-    _trainer(run_dir).train()
+    cartpole_trainer(run_dir, gate=AlwaysQuery(), **RUN).train()
     assert (run_dir / "checkpoint" / "dataset" / "prefetch.pkl").exists()
     return run_dir
 
@@ -96,7 +91,7 @@ def test_a_checkpoint_with_pickled_code_is_not_run(run, marker, how):
     with pytest.raises(CheckpointError, match=r"checkpoint/checkpoint\.pt.*checkpoint\.prev/checkpoint\.pt"):
         load_checkpoint(run)
     with pytest.raises(CheckpointError, match="weights_only=True"):
-        _trainer(run, resume=True)
+        cartpole_trainer(run, gate=AlwaysQuery(), resume=True, **RUN)
     assert not marker.exists()
 
 
@@ -174,7 +169,7 @@ def test_a_dataset_dump_with_pickled_code_is_refused(run, marker, vector, folder
     with pytest.raises(UnsafeCheckpointError, match=name):
         load_checkpoint(run)
     with pytest.raises(UnsafeCheckpointError, match=name):
-        _trainer(run, resume=True)
+        cartpole_trainer(run, gate=AlwaysQuery(), resume=True, **RUN)
     assert not marker.exists()
 
 
@@ -220,8 +215,8 @@ def test_a_hostile_novice_file_is_not_run(tmp_path, marker, how):
 
 
 def test_the_mlp_novice_state_is_code_free(tmp_path, marker):
-    learner = MLPLearner(2, 1, feature=FeatureScaling([2, 3], [100.0, 10.0]), epochs=5)
-    _trainer(tmp_path, learner=learner).train()
+    learner = cartpole_mlp(epochs=5)
+    cartpole_trainer(tmp_path, gate=AlwaysQuery(), learner=learner, **RUN).train()
     state, _ = load_checkpoint(tmp_path)  # the MLP's weights in checkpoint.pt, read with weights_only=True
     assert state["learner"]
     torch.save(learner.module.state_dict(), tmp_path / "novice.pt")  # as the recipe writes an MLP novice
@@ -230,7 +225,7 @@ def test_the_mlp_novice_state_is_code_free(tmp_path, marker):
     for folder in ("checkpoint", "checkpoint.prev"):
         _hostile_checkpoint(tmp_path / folder / "checkpoint.pt", marker, "torch.save")
     with pytest.raises(CheckpointError, match="checkpoint.pt"):
-        _trainer(tmp_path, learner=MLPLearner(2, 1, feature=FeatureScaling([2, 3], [100.0, 10.0]), epochs=5), resume=True)
+        cartpole_trainer(tmp_path, gate=AlwaysQuery(), learner=cartpole_mlp(epochs=5), resume=True, **RUN)
     assert not marker.exists()
 
 
@@ -264,7 +259,7 @@ def test_a_resume_that_falls_back_uses_the_previous_checkpoint_whole(run, finish
     _truncate(run / "checkpoint" / "checkpoint.pt")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        resumed = _trainer(run, resume=True)
+        resumed = cartpole_trainer(run, gate=AlwaysQuery(), resume=True, **RUN)
     assert resumed.checkpoint.frames == FRAMES - 30
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)  # "The resumed dataset has N rows for M expert labels"

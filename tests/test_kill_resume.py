@@ -24,8 +24,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from builders import REPO, SCRIPT_TINY, cartpole_gp, make_trainer, query_env, run_script, run_until
-from torchrl_devdagger.dagger import CheckpointError, DAggerTrainer, GPLearner, LabelledReplayBuffer, load_checkpoint
+from builders import REPO, SCRIPT_TINY, cartpole_trainer, run_script, run_until
+from torchrl_devdagger.dagger import CheckpointError, DAggerTrainer, LabelledReplayBuffer, load_checkpoint
 from torchrl_devdagger.dagger import checkpoint as checkpoint_module
 from torchrl_devdagger.envs import RandomActionTransform, make_cartpole_env
 from torchrl_devdagger.modules import GPPolicy
@@ -197,15 +197,9 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, reference, kill):
 
 
 # ------------------------------------------------------------------ in process
-def _trainer(run_dir=None, *, frames=420, random_action_prob=0.0, resume=False, refit_every=30):
-    torch.manual_seed(0)
-    return make_trainer(query_env(random_action_prob=random_action_prob), GPLearner(cartpole_gp()), LabelledReplayBuffer(1000),
-                        total_frames=frames, refit_every=refit_every, run_dir=run_dir, resume=resume)
-
-
 def _interrupted(run_dir, stop_at, **kwargs) -> DAggerTrainer:
     """A run that stops after ``stop_at`` frames, checkpointed as train() does."""
-    partial = run_until(_trainer(run_dir, **kwargs), stop_at)
+    partial = run_until(cartpole_trainer(run_dir, **kwargs), stop_at)
     assert 0 < partial.result.frames < partial.total_frames
     return partial
 
@@ -224,15 +218,15 @@ def _assert_same_training(reference: DAggerTrainer, resumed: DAggerTrainer) -> N
 
 
 def test_resume_with_random_actions_gives_the_same_run(tmp_path):
-    reference = _trainer(tmp_path / "a", random_action_prob=0.3)
+    reference = cartpole_trainer(tmp_path / "a", frames=420, random_action_prob=0.3)
     reference.train()
     labels_after_the_kill = sum(reference.result.labels_per_batch[240 // 30:])
     assert labels_after_the_kill > 0, "the test needs labels after the interruption"
     noise = [t for t in reference.env.transform.transforms if isinstance(t, RandomActionTransform)]
     assert len(noise) == 1
 
-    _interrupted(tmp_path / "b", 240, random_action_prob=0.3)
-    resumed = _trainer(tmp_path / "b", random_action_prob=0.3, resume=True)
+    _interrupted(tmp_path / "b", 240, frames=420, random_action_prob=0.3)
+    resumed = cartpole_trainer(tmp_path / "b", frames=420, random_action_prob=0.3, resume=True)
     resumed.train()
     _assert_same_training(reference, resumed)
 
@@ -270,7 +264,7 @@ def test_a_state_dict_without_the_generator_still_loads_with_a_warning():
 
 
 def test_a_save_killed_between_its_renames_is_finished_on_resume(tmp_path, monkeypatch):
-    reference = _trainer(tmp_path / "a", frames=300)
+    reference = cartpole_trainer(tmp_path / "a", frames=300)
     reference.train()
     saved = [30 * (i + 1) for i, n in enumerate(reference.result.labels_per_batch) if n > 0]
     assert len(saved) >= 2
@@ -285,19 +279,19 @@ def test_a_save_killed_between_its_renames_is_finished_on_resume(tmp_path, monke
 
     monkeypatch.setattr(checkpoint_module, "_commit", dying_commit)
     with pytest.raises(RuntimeError, match="killed between the renames"):
-        _trainer(tmp_path / "b", frames=300).train()
+        cartpole_trainer(tmp_path / "b", frames=300).train()
     monkeypatch.setattr(checkpoint_module, "_commit", commit)
     assert not (tmp_path / "b" / "checkpoint").exists() and (tmp_path / "b" / "checkpoint.prev").exists()
 
     with pytest.warns(UserWarning, match="interrupted the last checkpoint write"):
-        resumed = _trainer(tmp_path / "b", frames=300, resume=True)
+        resumed = cartpole_trainer(tmp_path / "b", frames=300, resume=True)
     assert resumed.checkpoint.frames == saved[1]
     resumed.train()
     _assert_same_training(reference, resumed)
 
 
 def test_an_incomplete_first_save_is_no_checkpoint(tmp_path):
-    _trainer(tmp_path, frames=60).train()
+    cartpole_trainer(tmp_path, frames=60).train()
     (tmp_path / "checkpoint").rename(tmp_path / "checkpoint.tmp")
     (tmp_path / "checkpoint.tmp" / "COMPLETE").unlink()  # killed before the new checkpoint was whole
     shutil.rmtree(tmp_path / "checkpoint.prev", ignore_errors=True)

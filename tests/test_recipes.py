@@ -7,7 +7,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from builders import run_recipe, run_script
+from builders import recipe_cfg, run_recipe, run_script
 from torchrl_devdagger.modules import GPPolicy
 
 
@@ -88,3 +88,24 @@ def test_recipe_end_to_end(tmp_path, recipe, extra):
         assert results["expert_labels"] == 90, "vanilla DAgger labels every visited state"
     if recipe == "bc":
         assert results["expert_labels"] == 60 and results["train"]["expert_steps"] == 60
+
+
+def test_tensorboard_logger_writes_the_runs_scalars(tmp_path):
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    base = ("protocol=paper", "protocol.eval_episodes=2", "diagnostics.episodes=0", "progress=false")
+    cfg = recipe_cfg("logger=tensorboard", "collector.total_frames=60", base=base)
+    results = run_recipe(cfg, tmp_path)
+    events = sorted((tmp_path / "logs").rglob("events.out.tfevents.*"))
+    assert events, "no tensorboard event file under logs/"
+    tags = set()
+    for path in events:
+        accumulator = EventAccumulator(str(path.parent))
+        accumulator.Reload()
+        tags |= set(accumulator.Tags()["scalars"])
+    assert "eval/novice_balanced_duration" in tags
+    accumulator = EventAccumulator(str(events[0].parent))
+    accumulator.Reload()
+    [event] = accumulator.Scalars("eval/novice_balanced_duration")
+    assert event.value == pytest.approx(results["novice"]["mean_balanced_duration"])

@@ -6,11 +6,10 @@ import pickle
 
 import pytest
 import torch
-from tensordict import TensorDict
 
-from builders import compose, run_recipe
+from builders import QUICK, make_trainer, recipe_cfg, run_recipe
 from torchrl_devdagger.config import CollectorConfig, RecipeConfig, collection_batch
-from torchrl_devdagger.dagger import DAggerTrainer, LabelledReplayBuffer, make_collector
+from torchrl_devdagger.dagger import DAggerTrainer, LabelledReplayBuffer
 from torchrl_devdagger.factories import make_learner, make_training_env_fns, training_env_seeds
 
 PROTOCOL = {"name": "paper", "max_steps": 100, "eval_random_action_prob": 0.2, "eval_episodes": 2,
@@ -42,7 +41,8 @@ class RecordingTrainer(DAggerTrainer):
         return super().store(data)
 
 
-def _trainer(backend: str, workers: int = 2, frames: int = 130):
+def _recording_run(backend: str, workers: int = 2, frames: int = 130) -> RecordingTrainer:
+    """The recipe's worker fleet (one env per worker) and novice, under a RecordingTrainer."""
     # batches of 10 env steps (5 per worker), refits every 30: labels reach the workers by
     # conditioning at the end of a batch, and by refits
     torch.manual_seed(0)
@@ -50,9 +50,10 @@ def _trainer(backend: str, workers: int = 2, frames: int = 130):
                                   "collector": {"num_workers": workers, "backend": backend, "total_frames": frames}})
     learner = make_learner(cfg.novice, env=cfg.env, device="cpu", seed=0)
     dataset = LabelledReplayBuffer(max_size=frames, input_keys=["observation"])
-    collector = make_collector(make_training_env_fns(cfg), learner.policy, frames_per_batch=collection_batch(frames, 30, workers),
-                               total_frames=frames, backend=backend, ray_init_config={"num_cpus": workers, "include_dashboard": False})
-    trainer = RecordingTrainer(collector, learner, dataset, total_frames=frames, refit_every=30, num_envs=workers)
+    trainer = make_trainer(make_training_env_fns(cfg), learner, dataset, total_frames=frames, refit_every=30,
+                           trainer_class=RecordingTrainer, backend=backend,
+                           ray_init_config={"num_cpus": workers, "include_dashboard": False})
+    assert trainer.num_envs == workers
     trainer.checks = []
     return trainer
 
@@ -74,8 +75,9 @@ def _assert_every_worker_acts_with_the_synced_novice(trainer, result):
     assert len(trainer.dataset) == result.expert_labels == len(set(steps.tolist()))
 
 
+@pytest.mark.slow
 def test_every_worker_acts_with_the_refitted_novice_multiprocessing():
-    trainer = _trainer("multiprocessing")
+    trainer = _recording_run("multiprocessing")
     result = trainer.train()
     assert not trainer.in_process and result.num_envs == 2 and result.frames == 130
     _assert_every_worker_acts_with_the_synced_novice(trainer, result)
@@ -84,7 +86,7 @@ def test_every_worker_acts_with_the_refitted_novice_multiprocessing():
 @pytest.mark.slow
 def test_ray_collector_runs_the_loop_on_a_local_ray_instance():
     ray = pytest.importorskip("ray")
-    trainer = _trainer("ray")
+    trainer = _recording_run("ray")
     try:
         result = trainer.train()
     finally:
@@ -93,16 +95,13 @@ def test_ray_collector_runs_the_loop_on_a_local_ray_instance():
     _assert_every_worker_acts_with_the_synced_novice(trainer, result)
 
 
-def _recipe_cfg(**collector):
-    cfg = compose("devdagger", ["protocol=paper", "protocol.eval_episodes=2", "collector.total_frames=120",
-                                "diagnostics.episodes=0", "evaluation.baselines=false", "progress=false", "logger=none"])
-    cfg["collector"].update(collector)
-    return cfg
+# The recipe runs here: builders.QUICK, 120 steps, no baselines' evaluation; the collector options as plain values.
+WORKER_RUN = ("collector.total_frames=120", "evaluation.baselines=false")
 
 
 @pytest.mark.slow
 def test_recipe_runs_on_two_workers_and_on_ray(tmp_path):
-    results = run_recipe(_recipe_cfg(num_workers=2), tmp_path / "mp")
+    results = run_recipe(recipe_cfg(*WORKER_RUN, base=QUICK, collector=dict(num_workers=2)), tmp_path / "mp")
     train = results["train"]
     assert train["num_workers"] == 2 and train["backend"] == "multiprocessing" and train["num_envs"] == 2
     assert train["env_seeds"] == training_env_seeds(0, 2) and sum(train["labels_per_env"]) == results["expert_labels"]
@@ -111,7 +110,7 @@ def test_recipe_runs_on_two_workers_and_on_ray(tmp_path):
 
     ray = pytest.importorskip("ray")
     try:
-        on_ray = run_recipe(_recipe_cfg(num_workers=2, backend="ray"), tmp_path / "ray")
+        on_ray = run_recipe(recipe_cfg(*WORKER_RUN, base=QUICK, collector=dict(num_workers=2, backend="ray")), tmp_path / "ray")
     finally:
         if ray.is_initialized():
             ray.shutdown()
@@ -151,7 +150,7 @@ def test_worker_env_factories_pickle_and_seed_their_share_of_the_fleet():
 )
 def test_bad_worker_options_fail_early_naming_the_field(collector, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):
-        RecipeConfig.from_dict(_recipe_cfg(**collector))
+        RecipeConfig.from_dict(recipe_cfg(*WORKER_RUN, base=QUICK, collector=collector))
 
 
 def test_ray_address_reaches_ray_init():
@@ -163,18 +162,18 @@ def test_ray_address_reaches_ray_init():
 
 def test_resume_with_workers_is_refused(tmp_path):
     with pytest.raises(ValueError, match="num_workers"):
-        run_recipe(_recipe_cfg(num_workers=2), tmp_path, resume=True)
+        run_recipe(recipe_cfg(*WORKER_RUN, base=QUICK, collector=dict(num_workers=2)), tmp_path, resume=True)
 
 
 @pytest.mark.slow
 def test_one_ray_worker_runs_checkpoints_and_refuses_resume(tmp_path):
     ray = pytest.importorskip("ray")
     try:
-        results = run_recipe(_recipe_cfg(num_workers=1, backend="ray"), tmp_path)
+        results = run_recipe(recipe_cfg(*WORKER_RUN, base=QUICK, collector=dict(num_workers=1, backend="ray")), tmp_path)
     finally:
         if ray.is_initialized():
             ray.shutdown()
     assert results["train"]["backend"] == "ray" and results["train"]["num_envs"] == 1
     assert (tmp_path / "checkpoint" / "checkpoint.pt").exists()  # saved without the (remote) env state
     with pytest.raises(ValueError, match="collector.backend=ray"):
-        run_recipe(_recipe_cfg(num_workers=1, backend="ray"), tmp_path, resume=True)
+        run_recipe(recipe_cfg(*WORKER_RUN, base=QUICK, collector=dict(num_workers=1, backend="ray")), tmp_path, resume=True)

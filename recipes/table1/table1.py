@@ -1,6 +1,6 @@
 """Reproduces the paper's Table 1 (and the same rows under the standard protocol), with extra baselines.
 
-    python recipes/table1/table1.py                       # everything (README "Results"), ~1 h on 2 cores
+    python recipes/table1/table1.py                       # every row (docs/results.md), about an hour on 2 cores
     python recipes/table1/table1.py quick=true out=outputs/table1_quick   # smoke run of every row
     python recipes/table1/table1.py protocol=paper seeds=2 methods=[expert,random,state_il,state_devdagger] extra_methods=[]
 

@@ -23,7 +23,7 @@ from torchrl_devdagger.factories import eval_seeds
 
 PIX = ("env.from_pixels=true",)
 # Visual DevDAgger: the expert drives (and labels) the first episode and a uniform random action
-# replaces the executed one 20% of the time (DART-style), see README "Visual DevDAgger".
+# replaces the executed one 20% of the time (DART-style), see docs/visual.md.
 DEV = (*PIX, "gate.warmup_steps=100", "collector.random_action_prob=0.2")
 # Visual DAgger labels all 1000 visited states: the novice is refitted after every 100-step
 # episode (a DAgger iteration) and its encoder retrained when the dataset has tripled.

@@ -98,8 +98,8 @@ class GPLearner(NoviceLearner):
 
     A visual novice (a GP whose ``feature`` is a CNN encoder) also trains its encoder: the
     deep-kernel fit ``fit_deep_kernel(gp, **feature_fit_options)``. It is the expensive
-    part of a refit, so ``train_feature`` says when it runs: ``"always"``, ``"never"`` (a fixed
-    encoder), or ``"growth"`` (default): at the first refit and whenever the dataset has grown by
+    part of a refit, so ``train_feature`` says when it runs: ``"always"``, ``"never"`` (default: a fixed
+    encoder), or ``"growth"`` (the visual recipes'): at the first refit and whenever the dataset has grown by
     the factor ``feature_growth`` since the last encoder fit; the refits in between fit the GP
     hyperparameters on the cached latents only.
 

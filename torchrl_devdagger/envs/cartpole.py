@@ -11,6 +11,7 @@ from torchrl.envs import Compose, StepCounter, TransformedEnv
 from torchrl.envs import GymEnv as _TorchRLGymEnv
 
 from torchrl_devdagger._validation import check_choice, check_int, check_probability
+from torchrl_devdagger.config.env import ENV_NAMES, RENDERERS  # the names the env group takes
 from torchrl_devdagger.envs.continuous_cartpole import CONTINUOUS_CARTPOLE_ID, register
 from torchrl_devdagger.envs.fast_render import RenderFrames, check_crop
 from torchrl_devdagger.envs.finite import NONFINITE_MODES, NonFiniteGuard
@@ -21,18 +22,6 @@ __all__ = ["make_cartpole_env", "make_env", "ENV_NAMES", "RENDERERS"]
 
 # Gymnasium renders through pygame; with no screen it must not try to open one.
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
-
-ENV_NAMES = {
-    "CartPole-v1": False,
-    "cartpole": False,
-    CONTINUOUS_CARTPOLE_ID: True,
-    "ContinuousCartPole-v1": True,
-    "continuous_cartpole": True,
-}
-
-# How ``from_pixels`` frames are made: gymnasium's pygame renderer + ResizeFrames, or
-# RenderFrames, which draws the small frame straight from the state (see fast_render.py).
-RENDERERS = ("gymnasium", "fast")
 
 _OPTIONS = (
     "max_steps",

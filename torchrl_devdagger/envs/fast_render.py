@@ -17,8 +17,7 @@ scene resized with torch's own antialiased-bilinear weights. The painter's order
 of each interval. Per call the work is a few tensor ops over ``[rows, B, window]``, where
 ``rows`` (about 150) are the canvas rows the batch's cart and pole can touch and ``window`` (about
 10 of 64) the output columns around each cart, then one ``[out rows, rows] @ [rows, B * window]``
-product; there is no Python loop over envs or pixels. Cost per frame: about 50 us in batches of
-64 on one core, against about 3 ms for gymnasium's render + resize.
+product; there is no Python loop over envs or pixels (``bench/pixel_pipeline.py`` measures it).
 """
 from __future__ import annotations
 

@@ -12,11 +12,11 @@ from torchrl.data import Categorical, Composite
 from torchrl.envs.transforms import Transform
 
 from torchrl_devdagger._validation import check_choice
+from torchrl_devdagger.config.env import NONFINITE_MODES
 
 __all__ = ["NONFINITE_MODES", "NonFiniteGuard", "NonFiniteObservationError"]
 
 # What NonFiniteGuard does with a non-finite observation (``env.on_nonfinite``).
-NONFINITE_MODES = ("raise", "skip_episode")
 
 
 class NonFiniteObservationError(ValueError):

@@ -27,8 +27,8 @@ class ResizeFrames(ObservationTransform):
 
     Reads images of shape ``[*batch, H, W, C]`` (channels last, as gymnasium renders them) or
     ``[*batch, C, H, W]`` and writes ``[*batch, C, size, size]`` float32 images. The resize runs
-    on the ``uint8`` image with torch's antialiased bilinear interpolation (about 5x cheaper than
-    converting the full frame to float first), then the small image is scaled to ``[0, 1]`` and
+    on the ``uint8`` image with torch's antialiased bilinear interpolation (cheaper than converting
+    the full frame to float first), then the small image is scaled to ``[0, 1]`` and
     clamped, so the :class:`~torchrl.data.Bounded` spec always holds. It is applied on reset too.
 
     TorchRL's :class:`~torchrl.envs.transforms.Resize` relies on torchvision, which is not a

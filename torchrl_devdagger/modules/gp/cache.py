@@ -46,31 +46,24 @@ class PredictionCache:
     def _watch(self, policy) -> None:
         """Collects what the cache depends on (modules, not tensors: a weight sync may swap tensors in)."""
         self._feature_modules = list(policy.feature.modules()) if policy.feature is not None else []
-        self._gp_slots = [(mod, name) for mod in policy.gp.modules() for name, p in mod._parameters.items() if p is not None]
+        self._gp_slots = [(mod._parameters, name) for mod in policy.gp.modules() for name, p in mod._parameters.items() if p is not None]
         self._watched = True
 
     def _state_key(self, policy) -> tuple:
         """Versions and storages of the policy's buffers and of the feature module's tensors."""
-        key = [policy._data_version, int(policy.data_version)]
-        for t in policy._buffers.values():
-            key.append(t._version)
-            key.append(t.data_ptr())
+        key = [policy._data_version, policy.data_version.item()]
+        tensors = list(policy._buffers.values())
         for mod in self._feature_modules:
-            for t in mod._parameters.values():
-                if t is not None:
-                    key.append(t._version)
-                    key.append(t.data_ptr())
-            for t in mod._buffers.values():
-                if t is not None:
-                    key.append(t._version)
-                    key.append(t.data_ptr())
+            tensors += mod._parameters.values()
+            tensors += mod._buffers.values()
+        key += [t._version for t in tensors if t is not None]
+        key += [t.data_ptr() for t in tensors if t is not None]
         return tuple(key)
 
     def _gp_unchanged(self) -> bool:
-        for (mod, name), cached in zip(self._gp_slots, self._values):
-            if not torch.equal(mod._parameters[name], cached):
-                return False
-        return True
+        # by value: GPyTorch's setters (e.g. ``kernel.lengthscale = 2``) write through ``.data``, no version bump
+        equal = torch.equal
+        return all(equal(params[name], cached) for (params, name), cached in zip(self._gp_slots, self._values))
 
     def valid(self, policy) -> bool:
         """Whether :attr:`predictor` reflects the policy as it is now."""
@@ -131,7 +124,7 @@ class PredictionCache:
             predictor = self._build(policy, features)
         self.predictor = predictor
         self._key = self._state_key(policy)
-        self._values = [mod._parameters[name].detach().clone() for mod, name in self._gp_slots]
+        self._values = [params[name].detach().clone() for params, name in self._gp_slots]
         self.rebuilds += 1
         return predictor
 

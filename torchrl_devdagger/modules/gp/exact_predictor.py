@@ -255,20 +255,8 @@ class ExactGPPredictor(PredictorBase):
         if self.A is None:
             mean = self.mean_bias3.expand(m, 1, N).transpose(0, 1)
             var2 = self.prior_var2.expand(2, m, N)
-        elif m == 1:  # 2-D tensors throughout, [3, N] assembled and viewed as [3, 1, N] at the end
-            if N == 1:  # the per-step query: one kernel row, one dot product, one triangular solve
-                u = torch.addmm(self.kernel_mask, (self.F - f).square_(), self.kernel_weight).exp_()  # [cap, 1]
-                v = torch.linalg.solve_triangular(self.L2, u, upper=False)  # [cap, 1]
-                q = torch.mm(v.mT, v)  # [1, 1]
-            else:
-                u = self._kernel(f)[0]  # [cap, N]
-                v = torch.linalg.solve_triangular(self.L2, u, upper=False)
-                q = torch.linalg.vecdot(v, v, dim=0)  # [N]
-            mean = torch.addmm(self.mean_bias, self._alpha_row, u)  # [1, N]
-            if self.mean_weight is not None:
-                mean = mean + (f.to(torch.float64) @ self.mean_weight).T
-            std2 = torch.sub(self._prior_var2_1, q).clamp_min_(self._min_var2_1).sqrt_()  # [2, N]
-            return torch.cat((mean, std2), 0).unsqueeze(1)
+        elif m == 1:
+            return self._single_output(f).unsqueeze(1)
         else:
             u = self._kernel(f)  # [m, cap, N]
             mean = torch.baddbmm(self.mean_bias3, self.alpha, u).transpose(0, 1)  # [1, m, N]
@@ -277,6 +265,28 @@ class ExactGPPredictor(PredictorBase):
         if self.mean_weight is not None:
             mean = mean + (f.to(torch.float64) @ self.mean_weight).T.unsqueeze(0)
         std2 = var2.clamp_min(self.min_var2).sqrt_()
+        return torch.cat((mean, std2), 0)
+
+    def stacked_rows(self, f: torch.Tensor) -> torch.Tensor:
+        """:meth:`stacked` as ``[3, N, m]``: one row per query point (the layout a policy returns)."""
+        if self.m == 1 and self.A is not None and f.shape[0] <= self.chunk_size:
+            return self._single_output(f).unsqueeze(-1)
+        return super().stacked_rows(f)
+
+    def _single_output(self, f: torch.Tensor) -> torch.Tensor:
+        """``[3, N]`` for one output: 2-D tensors throughout, the fewest kernels for the per-step query."""
+        if f.shape[0] == 1:  # the per-step query: one kernel row, one dot product, one triangular solve
+            u = torch.addmm(self.kernel_mask, (self.F - f).square_(), self.kernel_weight).exp_()  # [cap, 1]
+            v = torch.linalg.solve_triangular(self.L2, u, upper=False)  # [cap, 1]
+            q = torch.mm(v.mT, v)  # [1, 1]
+        else:
+            u = self._kernel(f)[0]  # [cap, N]
+            v = torch.linalg.solve_triangular(self.L2, u, upper=False)
+            q = torch.linalg.vecdot(v, v, dim=0)  # [N]
+        mean = torch.addmm(self.mean_bias, self._alpha_row, u)  # [1, N]
+        if self.mean_weight is not None:
+            mean = mean + (f.to(torch.float64) @ self.mean_weight).T
+        std2 = torch.sub(self._prior_var2_1, q).clamp_min_(self._min_var2_1).sqrt_()  # [2, N]
         return torch.cat((mean, std2), 0)
 
     def _kernel(self, f: torch.Tensor) -> torch.Tensor:

@@ -259,15 +259,14 @@ def exact_marginal_log_likelihood(
     *,
     jitter: float | None = None,
 ) -> torch.Tensor:
-    """Exact marginal log-likelihood per output, the same value as GPyTorch's, computed faster.
+    """Exact marginal log-likelihood per output: the same value as GPyTorch's, with an analytic gradient.
 
     Returns ``ExactMarginalLogLikelihood(model.likelihood, model)(model(inputs), targets)``
     (log evidence plus the log densities of the model's priors, divided by ``n``), shape
     ``[m]``, differentiable w.r.t. the model's hyperparameters (and ``inputs``). The kernel
     matrix is built from the model's (constrained) hyperparameters and the gradient of the
-    Gaussian log evidence is analytic (see :class:`_RBFGaussianNegLogLik`), about twice as
-    fast as GPyTorch at n = 1000. The test-suite checks value and gradients against
-    GPyTorch's ``ExactMarginalLogLikelihood``.
+    Gaussian log evidence is analytic (see :class:`_RBFGaussianNegLogLik`). The test suite checks
+    value and gradients against GPyTorch's ``ExactMarginalLogLikelihood``.
 
     Args:
         model (BatchIndependentExactGP): the model (its likelihood is ``model.likelihood``).

@@ -31,10 +31,10 @@ from torchrl_devdagger.modules.gp.serialization import (
 )
 from torchrl_devdagger.modules.gp.standardization import input_statistics, target_statistics
 from torchrl_devdagger.modules.gp.training_set import (
-    allocate,
     append_data,
     features_are_float64,
     features_of,
+    register_buffers,
     write_data,
 )
 
@@ -147,6 +147,8 @@ class GPPolicy(TensorDictModuleBase):
 
         self.feature = feature
         self._feature_in_float64 = features_are_float64(feature)
+        self._trainable_feature = feature is not None and any(p.requires_grad for p in feature.parameters())
+        self._discrete = opts.action_mapping == "discrete"
         likelihood = make_likelihood(action_dim, noise_lower_bound=opts.noise_lower_bound, initial_noise=opts.initial_noise)
         self.gp = BatchIndependentExactGP(
             input_dim, action_dim, likelihood, mean=opts.mean, lengthscale_prior=opts.lengthscale_prior,
@@ -163,32 +165,9 @@ class GPPolicy(TensorDictModuleBase):
             # new statistics keeps its output-unit value (0)
             self.gp.mean_module.bias.requires_grad_(False)
 
-        f64 = torch.float64
-        if isinstance(obs_dtype, str):
-            obs_dtype = str_to_dtype(obs_dtype)
-        self._obs_dtype_arg = obs_dtype
-        capacity = opts.capacity
-        if obs_shape is not None:
-            obs_shape = tuple(int(s) for s in obs_shape)
-            self.register_buffer("train_inputs", allocate((capacity, *obs_shape), obs_dtype or torch.get_default_dtype(), "capacity"))
-        else:  # allocated on the first data (or load_state_dict)
-            self.register_buffer("train_inputs", torch.zeros((capacity, 0), dtype=obs_dtype or torch.get_default_dtype()))
-        self._obs_shape = obs_shape
-        self.register_buffer("train_targets", allocate((capacity, action_dim), f64, "capacity"))
-        self.register_buffer("num_data", torch.zeros((), dtype=torch.long))
-        self.register_buffer("input_mean", torch.zeros(input_dim, dtype=f64))
-        self.register_buffer("input_std", torch.ones(input_dim, dtype=f64))
-        self.register_buffer("target_mean", torch.zeros(action_dim, dtype=f64))
-        self.register_buffer("target_std", torch.full((action_dim,), opts.target_scale or 1.0, dtype=f64))
-        self.register_buffer("num_fits", torch.zeros((), dtype=torch.long))
-        # bumped by every change of the data or the fit: a copy that receives the buffers by a weight
-        # sync (whose in-place writes bump no tensor version) compares it by value
-        self.register_buffer("data_version", torch.zeros((), dtype=torch.long))
-        if opts.max_exact_points is not None:
-            # the sparse GP's inducing inputs, in feature units; valid when num_inducing > 0
-            self.register_buffer("inducing_inputs", allocate((opts.inducing_points, input_dim), f64, "inducing_points"))
-            self.register_buffer("num_inducing", torch.zeros((), dtype=torch.long))
+        register_buffers(self, obs_shape, str_to_dtype(obs_dtype) if isinstance(obs_dtype, str) else obs_dtype)
         self._data_version = 0
+        self._device = self.train_targets.device
         self._cache = PredictionCache()
         self._feature_checked = False
         self.last_fit: FitResult | None = None
@@ -234,7 +213,7 @@ class GPPolicy(TensorDictModuleBase):
 
     @property
     def device(self) -> torch.device:
-        return self.train_targets.device
+        return self._device
 
     @property
     def predictor(self):
@@ -350,27 +329,32 @@ class GPPolicy(TensorDictModuleBase):
         in_keys = self.in_keys
         x = tensordict.get(in_keys[0]) if len(in_keys) == 1 else torch.cat([tensordict.get(k) for k in in_keys], -1)
         out_device = x.device
-        if out_device != self.device:  # e.g. a CPU env driving a CUDA novice outside a collector
-            x = x.to(self.device)
-        with torch.no_grad():
-            loc, scale, latent = predict_stacked(self, x, self._in_key_names).unbind(0)
-            if out_device != loc.device:
-                loc, scale, latent = loc.to(out_device), scale.to(out_device), latent.to(out_device)
-            tensordict.set(self.loc_key, loc)
-            tensordict.set(self.scale_key, scale)
-            tensordict.set(self.latent_scale_key, latent)
-            if self.options.action_mapping == "identity":
-                action = loc.clone()
-            else:
-                action = (loc > 0).long()
-                if self.action_dim == 1:
-                    action = action.squeeze(-1)
-            tensordict.set(self.action_key, action)
-            predictor = self._cache.predictor  # the posterior the call above used
-            if self.prior_std_key is not None:
-                tensordict.set(self.prior_std_key, predictor.prior_std.to(loc).expand(loc.shape))
-            if self.latent_prior_std_key is not None:
-                tensordict.set(self.latent_prior_std_key, predictor.latent_prior_std.to(loc).expand(loc.shape))
+        if out_device != self._device:  # e.g. a CPU env driving a CUDA novice outside a collector
+            x = x.to(self._device)
+        if x.requires_grad or self._trainable_feature:
+            with torch.no_grad():
+                out = predict_stacked(self, x, self._in_key_names)
+        else:  # nothing to record a graph of: no grad mode to enter
+            out = predict_stacked(self, x, self._in_key_names)
+        if out_device != out.device:
+            out = out.to(out_device)
+        loc, scale, latent = out.unbind(0)
+        tensordict.set(self.loc_key, loc)
+        tensordict.set(self.scale_key, scale)
+        tensordict.set(self.latent_scale_key, latent)
+        if self._discrete:
+            action = (loc > 0).long()
+            tensordict.set(self.action_key, action.squeeze(-1) if self.action_dim == 1 else action)
+        else:
+            tensordict.set(self.action_key, loc.clone())
+        # the thresholds of the posterior the call above used, in the output dtype (views of a cache)
+        prior, latent_prior = self._cache.predictor.prior_stds(loc)
+        if prior.shape != loc.shape:
+            prior, latent_prior = prior.expand(loc.shape), latent_prior.expand(loc.shape)
+        if self.prior_std_key is not None:
+            tensordict.set(self.prior_std_key, prior)
+        if self.latent_prior_std_key is not None:
+            tensordict.set(self.latent_prior_std_key, latent_prior)
         return tensordict
 
     # ================================================================== fit, save, load
@@ -433,6 +417,7 @@ class GPPolicy(TensorDictModuleBase):
 
     def _apply(self, fn, *args, **kwargs):
         out = super()._apply(fn, *args, **kwargs)
+        self._device = self.train_targets.device
         self._cache.invalidate()
         return out
 

@@ -66,21 +66,20 @@ def predict_stacked(policy, x: torch.Tensor, name: str) -> torch.Tensor:
                 f"GPPolicy: the feature module maps the input {name} of shape {tuple(x.shape)} to features of "
                 f"shape {tuple(f.shape)}, but input_dim={policy.input_dim}: set input_dim to the feature dimension."
             )
-    out = predictor.stacked(f)  # [3, m, N] float64
+    out = predictor.stacked_rows(f)  # [3, N, m] float64
     out_dtype = x.dtype if x.is_floating_point() else torch.get_default_dtype()
-    if out.numel():  # never a silent nan/inf in loc/scale: one reduction (nan propagates through amax)
+    cast = out if out_dtype == torch.float64 else out.to(out_dtype)
+    # never a silent nan/inf in loc/scale: one reduction of what is returned (a nan, an inf, or a value
+    # that overflowed the output dtype makes the sum non-finite; an overflowing sum of finite values
+    # falls through to the exact check)
+    if not math.isfinite(cast.sum().item()) and out.numel():
         big = out.abs().amax().item()
         limit = torch.finfo(out_dtype).max
         if not big <= limit:
             _refuse_output(big, limit, out_dtype, name)
-    if out_dtype != torch.float64:
-        out = out.to(out_dtype)
-    out = out.transpose(1, 2)  # [3, N, m]
-    if policy.action_dim > 1:
-        out = out.contiguous()
     if len(batch_shape) != 1:
-        out = out.reshape(3, *batch_shape, policy.action_dim)
-    return out
+        cast = cast.reshape(3, *batch_shape, policy.action_dim)
+    return cast
 
 
 def _refuse_output(big: float, limit: float, out_dtype: torch.dtype, name: str) -> None:

@@ -64,6 +64,15 @@ class PredictorBase:
         self.outputscale, self.noise = outputscale, noise
         return inv_scale, shift
 
+    def prior_stds(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(prior_std, latent_prior_std)`` ``[m]`` in the dtype and on the device of ``like`` (cached: do not modify)."""
+        key = (like.dtype, like.device)
+        cached = self.__dict__.setdefault("_prior_stds", {})
+        out = cached.get(key)
+        if out is None:
+            out = cached[key] = (self.prior_std.to(like), self.latent_prior_std.to(like))
+        return out
+
     def _residual(self, F: torch.Tensor, Y: torch.Tensor) -> torch.Tensor:
         """Standardized residuals ``[m, k]`` of targets ``Y`` ``[k, m]`` from the mean function at features ``F`` ``[k, d]``."""
         input_mean, input_std, target_mean, target_std = self._stats
@@ -75,7 +84,13 @@ class PredictorBase:
         return Ys - b_std.unsqueeze(-1)
 
     def stacked(self, f: torch.Tensor) -> torch.Tensor:  # pragma: no cover - the subclasses'
+        """``[3, m, N]`` float64 at features ``f`` ``[N, d]``: predictive mean, ``sqrt(var_f + noise)``, ``sqrt(var_f)``."""
         raise NotImplementedError
+
+    def stacked_rows(self, f: torch.Tensor) -> torch.Tensor:
+        """:meth:`stacked` as ``[3, N, m]`` (contiguous): one row per query point."""
+        out = self.stacked(f).transpose(1, 2)
+        return out if self.m == 1 else out.contiguous()
 
     def __call__(self, f: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(loc, scale, latent_scale)`` at features ``f`` ``[N, d]``, each ``[N, m]`` float64 in output units:

@@ -19,6 +19,7 @@ __all__ = [
     "check_data",
     "features_of",
     "features_are_float64",
+    "register_buffers",
     "short_error",
     "training_features",
     "write_data",
@@ -45,6 +46,38 @@ def allocate(shape: tuple[int, ...], dtype: torch.dtype, option: str, device=Non
             f"GPPolicy({option}={shape[0]}): cannot allocate a buffer of shape {tuple(shape)} ({dtype}): {short_error(err)}. "
             f"The buffers are allocated in full at construction; lower {option}."
         ) from err
+
+
+def register_buffers(policy, obs_shape, obs_dtype) -> None:
+    """Registers the policy's buffers: the training set, the standardization statistics, the counters.
+
+    ``train_inputs`` ``[capacity, *obs_shape]`` (allocated at the first data when ``obs_shape`` is None),
+    ``train_targets`` ``[capacity, action_dim]`` float64, ``num_data``, ``input_mean``/``input_std``,
+    ``target_mean``/``target_std``, ``num_fits``, ``data_version`` (bumped by every change of the data
+    or the fit: a copy that receives the buffers by a weight sync, whose in-place writes bump no tensor
+    version, compares it by value) and, with ``max_exact_points``, the sparse GP's inducing inputs
+    (feature units; valid when ``num_inducing > 0``).
+    """
+    opts, f64 = policy.options, torch.float64
+    capacity, input_dim, action_dim = opts.capacity, policy.input_dim, policy.action_dim
+    policy._obs_dtype_arg = obs_dtype
+    if obs_shape is not None:
+        obs_shape = tuple(int(s) for s in obs_shape)
+        policy.register_buffer("train_inputs", allocate((capacity, *obs_shape), obs_dtype or torch.get_default_dtype(), "capacity"))
+    else:
+        policy.register_buffer("train_inputs", torch.zeros((capacity, 0), dtype=obs_dtype or torch.get_default_dtype()))
+    policy._obs_shape = obs_shape
+    policy.register_buffer("train_targets", allocate((capacity, action_dim), f64, "capacity"))
+    policy.register_buffer("num_data", torch.zeros((), dtype=torch.long))
+    policy.register_buffer("input_mean", torch.zeros(input_dim, dtype=f64))
+    policy.register_buffer("input_std", torch.ones(input_dim, dtype=f64))
+    policy.register_buffer("target_mean", torch.zeros(action_dim, dtype=f64))
+    policy.register_buffer("target_std", torch.full((action_dim,), opts.target_scale or 1.0, dtype=f64))
+    policy.register_buffer("num_fits", torch.zeros((), dtype=torch.long))
+    policy.register_buffer("data_version", torch.zeros((), dtype=torch.long))
+    if opts.max_exact_points is not None:
+        policy.register_buffer("inducing_inputs", allocate((opts.inducing_points, input_dim), f64, "inducing_points"))
+        policy.register_buffer("num_inducing", torch.zeros((), dtype=torch.long))
 
 
 def allocate_observations(policy, obs_shape: tuple[int, ...], dtype: torch.dtype) -> None:
