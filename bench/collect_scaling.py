@@ -66,7 +66,7 @@ def make_novice(cfg: RecipeConfig, seed: int = 0):
     env = make_cartpole_env(max_steps=cfg.protocol.max_steps, seed=12345, **cfg.env.env_kwargs())
     data = env.rollout(cfg.protocol.max_steps, PIDExpert())
     env.close()
-    learner.module.set_data(data[cfg.env.input_key], data["expert_action"].to(torch.float64))
+    learner.module.set_data(data[cfg.input_key], data["expert_action"].to(torch.float64))
     return learner.policy
 
 
@@ -113,13 +113,13 @@ def main() -> None:
     n = args.workers
     rows = []
     for name, env_overrides, frames in (
-        ("state", ["env.name=CartPole-v1"], args.state_frames),
-        ("pixels", ["env.name=CartPole-v1", "env.from_pixels=true", "env.frame_size=64", "env.frames=2",
+        ("state", ["task=cartpole"], args.state_frames),
+        ("pixels", ["task=cartpole", "env.from_pixels=true", "env.frame_size=64", "env.frames=2",
                     f"env.renderer={args.renderer}"], args.pixel_frames),
     ):
         single_cfg, cfg = run_config(env_overrides, 1, frames), run_config(env_overrides, n, frames)
         policy = make_novice(single_cfg)
-        single = make_training_env(single_cfg, make_expert(single_cfg.expert), make_gate(single_cfg.gate, seed=0))
+        single = make_training_env(single_cfg, make_expert(single_cfg.expert, single_cfg.task), make_gate(single_cfg.gate, seed=0))
         start1, rate1 = throughput(single, policy, frames, args.batch_per_worker)
         fns = worker_env_fns(cfg)
         startn, raten = throughput(fns, policy, frames, args.batch_per_worker * n)

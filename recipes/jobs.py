@@ -25,7 +25,7 @@ from typing import Any
 
 from compose import compose, load_recipe
 
-from torchrl_devdagger.config import EnvConfig, RecipeConfig
+from torchrl_devdagger.config import RecipeConfig
 from torchrl_devdagger.evaluation import evaluate_policy
 from torchrl_devdagger.factories import eval_seeds, make_eval_env_fn, make_expert
 
@@ -85,10 +85,10 @@ def _evaluate_baseline(job: Job, conf: Path) -> dict[str, Any]:
     cfg = RecipeConfig.from_dict(compose("devdagger", [*job.overrides, "logger=none"], conf))
     protocol = cfg.protocol
     seeds = eval_seeds(job.seed, protocol.eval_episodes)
-    make_env = make_eval_env_fn(cfg.replace(env=EnvConfig(name=cfg.env.name)))  # the state env
+    make_env = make_eval_env_fn(cfg, from_pixels=False)  # the state env
     start = time.perf_counter()
     if job.baseline == "expert":
-        expert = make_expert(cfg.expert, continuous=cfg.env.continuous)
+        expert = make_expert(cfg.expert, cfg.task)
         stats = evaluate_policy(expert, make_env, seeds, protocol.max_steps, reset_policy=expert.reset)
     else:
         stats = evaluate_policy(None, make_env, seeds, protocol.max_steps)

@@ -41,7 +41,8 @@ def test_curve_frames_round_up_to_batch_ends_and_drop_the_final_point():
 
 
 def test_evaluation_options_are_checked():
-    assert EvaluationConfig.from_dict(None).to_dict() == {"baselines": True, "curve_points": [], "curve_episodes": 5}
+    assert EvaluationConfig.from_dict(None).to_dict() == {"baselines": True, "curve_points": [0.25, 0.5], "curve_episodes": 5,
+                                                          "figures": True}
     with pytest.raises(ValueError, match="evaluation.curve_points"):
         EvaluationConfig.from_dict({"curve_points": [1.5]})
     with pytest.raises(ValueError, match="evaluation.baselines"):
@@ -57,7 +58,7 @@ def test_learning_curve_does_not_change_the_run(tmp_path):
                                     "collector.refit_every=10", "progress=false", "logger=none", *extra])
         return run_recipe(cfg, tmp_path / name)
 
-    plain = run("plain", [])
+    plain = run("plain", ["evaluation.curve_points=[]"])
     curved = run("curved", ["evaluation.curve_points=[0.2,0.5]", "evaluation.curve_episodes=2", "evaluation.baselines=false"])
     assert curved["expert_labels"] == plain["expert_labels"]
     assert curved["train"]["episode_lengths"] == plain["train"]["episode_lengths"]

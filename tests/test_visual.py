@@ -19,13 +19,13 @@ PAPER = {"name": "paper", "max_steps": 100, "eval_random_action_prob": 0.2, "eva
 
 
 def test_env_config_reads_the_pixel_fields_and_refuses_unknown_ones():
-    assert EnvConfig.from_dict({"name": "CartPole-v1"}).env_kwargs() == {"from_pixels": False, "continuous": False,
-                                                                         "on_nonfinite": "raise"}
+    assert EnvConfig.from_dict(None).env_kwargs() == {"from_pixels": False, "on_nonfinite": "raise"}
     opts = EnvConfig.from_dict({"from_pixels": True, "frame_size": 32, "frames": 3, "crop": [140, 0, 200, 600]}).env_kwargs()
-    assert opts == {"from_pixels": True, "continuous": False, "frame_size": 32, "frames": 3, "crop": (140, 0, 200, 600),
+    assert opts == {"from_pixels": True, "frame_size": 32, "frames": 3, "crop": (140, 0, 200, 600),
                     "renderer": "gymnasium", "on_nonfinite": "raise"}
-    assert EnvConfig.from_dict({"from_pixels": True}).input_key == "pixels"
-    assert EnvConfig.from_dict(None).input_key == "observation"
+    assert EnvConfig.from_dict({"from_pixels": True, "frames": 3}).pixel_shape == (9, 64, 64)
+    with pytest.raises(ValueError, match="env.name.*task"):  # the env is the task's now
+        EnvConfig.from_dict({"name": "CartPole-v1"})
     assert EnvConfig.from_dict({"from_pixels": True, "renderer": "fast"}).env_kwargs()["renderer"] == "fast"
     with pytest.raises(ValueError, match="env.renderer"):
         EnvConfig.from_dict({"from_pixels": True, "renderer": "pygame"})

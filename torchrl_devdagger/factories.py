@@ -28,6 +28,7 @@ from torchrl_devdagger.config import (
     novice_config,
 )
 from torchrl_devdagger.config.novice import FEATURES
+from torchrl_devdagger.config.task import TaskConfig
 from torchrl_devdagger.config.recipe import ENSEMBLE_PIXELS_ERROR, check_encoder_frames, check_gp_buffers
 from torchrl_devdagger.dagger import (
     EnsembleLearner,
@@ -42,6 +43,8 @@ from torchrl_devdagger.dagger import (
     make_gate as build_gate,
 )
 from torchrl_devdagger.envs import make_cartpole_env
+from torchrl_devdagger.envs.interface import TaskInterface, probe_task
+from torchrl_devdagger.envs.task_env import locate, make_gym_env, make_user_env
 from torchrl_devdagger.experts import RetryingExpert, make_expert as build_expert
 from torchrl_devdagger.modules import FeatureScaling, GPPolicy, PixelEncoder
 
@@ -57,8 +60,11 @@ __all__ = [
     "make_learner",
     "make_logger",
     "make_pixel_encoder",
+    "make_task_env",
     "make_training_env",
+    "probe",
     "make_training_env_fns",
+    "make_success_fn",
     "training_env_seeds",
 ]
 
@@ -78,10 +84,24 @@ def eval_seeds(seed: int, episodes: int, offset: int = EVAL_SEED_OFFSET) -> list
     return [offset + 1000 * int(seed) + i for i in range(int(episodes))]
 
 
-def make_expert(cfg: ExpertConfig | Mapping | None = None, *, continuous: bool = False):
-    """The expert of the ``expert`` group; with a timeout or retries, wrapped in a :class:`~torchrl_devdagger.experts.RetryingExpert`."""
-    cfg = ExpertConfig.from_dict(cfg)
-    expert = build_expert(cfg.name, action_type="continuous" if continuous else "discrete")
+def make_expert(cfg: ExpertConfig | Mapping | None = None, task: TaskConfig | Mapping | None = None):
+    """The task's expert (``expert.name`` if set, else ``task.expert``); with a timeout or retries, wrapped in a
+    :class:`~torchrl_devdagger.experts.RetryingExpert`.
+
+    ``task.expert`` is a shipped expert's name or ``{_target_: module.callable, **kwargs}``: your factory,
+    called with those keyword arguments, returning a TensorDict module.
+    """
+    cfg, task = ExpertConfig.from_dict(cfg), TaskConfig.from_dict(task)
+    spec = cfg.name if cfg.name is not None else task.expert
+    if isinstance(spec, Mapping):
+        kwargs = {k: v for k, v in spec.items() if k != "_target_"}
+        expert = locate(spec["_target_"], "task.expert._target_")(**kwargs)
+        if not callable(expert):
+            raise TypeError(f"task.expert._target_={spec['_target_']!r} returned a {type(expert).__name__}, not a TensorDict module.")
+    elif spec in ("pid", "pd", "lqr"):
+        expert = build_expert(spec, action_type="continuous" if task.continuous_cartpole else "discrete")
+    else:
+        expert = build_expert(spec)
     if cfg.timeout_s is None and cfg.retries == 0:
         return expert
     return RetryingExpert(expert, timeout_s=cfg.timeout_s, retries=cfg.retries)
@@ -99,25 +119,48 @@ def make_gate(cfg: GateConfig | Mapping | None = None, *, seed: int = 0):
     return WarmupGate(gate, cfg.warmup_steps) if cfg.warmup_steps > 0 else gate
 
 
-def make_feature(name: str) -> FeatureScaling:
-    """The named state feature step (``"paper"`` or ``"state"``, see :data:`~torchrl_devdagger.config.novice.FEATURES`)."""
-    indices, scales = FEATURES[name]
+def make_feature(name: Any) -> FeatureScaling | None:
+    """The state feature step: a cart-pole name (``"paper"``, ``"state"``, see :data:`~torchrl_devdagger.config.novice.FEATURES`),
+    ``{"indices": [...], "scales": [...]}``, or ``None`` (no feature step: the observation as it is)."""
+    if name is None:
+        return None
+    indices, scales = FEATURES[name] if isinstance(name, str) else (name["indices"], name["scales"])
     return FeatureScaling(indices, scales)
 
 
-def make_pixel_encoder(cfg: EncoderConfig | Mapping | None, env: EnvConfig) -> PixelEncoder:
-    """The CNN of a visual novice (the ``encoder`` group) for the frames of ``env``."""
+def make_pixel_encoder(cfg: EncoderConfig | Mapping | None, env: EnvConfig, state_dim: int = 2) -> PixelEncoder:
+    """The CNN of a visual novice (the ``encoder`` group) for the frames of ``env``; ``state_dim``: the size of the
+    state-regression head's target (used when ``encoder.state_weight > 0``)."""
     cfg = EncoderConfig.from_dict(cfg)
     check_encoder_frames(cfg, env)
     return PixelEncoder(
         cfg.latent_dim,
-        in_channels=env.obs_shape[0],
+        in_channels=env.pixel_shape[0],
         image_size=env.frame_size,
         blocks=cfg.blocks,
         channels=cfg.channels,
         architecture=cfg.architecture,
-        state_head_dim=len(FEATURES["paper"][0]) if cfg.state_weight > 0 else 0,
+        state_head_dim=state_dim if cfg.state_weight > 0 else 0,
     )
+
+
+def probe(task: TaskConfig | Mapping | None = None, env: EnvConfig | Mapping | None = None, expert=None) -> TaskInterface:
+    """The task's :class:`~torchrl_devdagger.envs.interface.TaskInterface`, from one reset of a state env and one
+    expert call (``expert``: default a fresh :func:`make_expert` of the task; a stateful expert is changed by the
+    call, so do not pass the one the run will query); the probe env is closed."""
+    task = TaskConfig.from_dict(task)
+    state_env = make_task_env(task, EnvConfig.from_dict({**as_dict(env), "from_pixels": False}), seed=0, max_steps=10)
+    try:
+        return probe_task(state_env, make_expert(None, task) if expert is None else expert, task.in_keys)
+    finally:
+        state_env.close(raise_if_closed=False)
+
+
+def as_dict(cfg: Any) -> dict[str, Any]:
+    """A config (dataclass or mapping, or ``None``) as a plain dict."""
+    if cfg is None:
+        return {}
+    return cfg.to_dict() if hasattr(cfg, "to_dict") else dict(cfg)
 
 
 def make_learner(
@@ -125,32 +168,53 @@ def make_learner(
     *,
     env: EnvConfig | Mapping | None = None,
     encoder: EncoderConfig | Mapping | None = None,
+    task: TaskConfig | Mapping | None = None,
+    interface: TaskInterface | None = None,
     device=None,
     seed: int = 0,
 ) -> NoviceLearner:
-    """The novice of the ``novice`` group (``kind``: gp, mlp or ensemble) for the env of ``env``.
+    """The novice of the ``novice`` group (``kind``: gp, mlp or ensemble) for the task ``task`` (default cart-pole).
 
-    A visual run (``env.from_pixels``) reads ``"pixels"``: the GP's feature step is the CNN of the
-    ``encoder`` group, trained with the GP (deep kernel learning), ``novice.pixels`` overrides the
-    GP's options, and the mirror is a left-right flip of the frames.
+    Its outputs and action mapping follow the task (``interface``, default :func:`probe`): one output and
+    ``loc > 0`` for cart-pole's command, K outputs and their argmax for K discrete actions, one output per
+    dimension of a continuous action. Its features are ``novice.features`` or the task's; it mirrors labels
+    where ``novice.mirror`` says (``null``: where the task has a symmetry). A visual run
+    (``env.from_pixels``) reads ``"pixels"``: the GP's feature step is the CNN of the ``encoder`` group,
+    trained with the GP (deep kernel learning), ``novice.pixels`` overrides the GP's options, and the mirror
+    is a left-right flip of the frames.
     """
-    novice, env = novice_config(novice), EnvConfig.from_dict(env)
-    mapping = "identity" if env.continuous else "discrete"
+    novice, env, task = novice_config(novice), EnvConfig.from_dict(env), TaskConfig.from_dict(task)
+    interface = probe(task, env) if interface is None else interface
+    mapping, action_dim = interface.action_mapping, interface.action_dim
     pixels = env.from_pixels
-    in_key = env.input_key
+    in_key = "pixels" if pixels else task.in_keys[0]
+    named = getattr(novice, "features", None)
+    features = named if named is not None else task.features
+    mirror = getattr(novice, "mirror", None)
+    mirror = bool(task.symmetry is not None if mirror is None else mirror)
+    state_feature = make_feature(features)
+
+    def state_inputs() -> tuple[Any, int]:
+        dim = state_feature.out_features if state_feature is not None else int(interface.obs_shape[-1])
+        return state_feature, dim
+
     if isinstance(novice, EnsembleNoviceConfig):
         if pixels:
             raise ValueError(ENSEMBLE_PIXELS_ERROR)
-        feature = make_feature(novice.features)
+        feature, input_dim = state_inputs()
         return EnsembleLearner(
-            feature.out_features, 1, feature=feature, members=novice.members, num_cells=novice.num_cells,
-            epochs=novice.epochs, lr=novice.lr, mirror=novice.mirror, seed=seed, action_mapping=mapping, in_key=in_key,
+            input_dim, action_dim, feature=feature, members=novice.members, num_cells=novice.num_cells,
+            epochs=novice.epochs, lr=novice.lr, mirror=mirror, seed=seed, action_mapping=mapping, in_key=in_key,
         )
+    aux_dim = state_inputs()[1]
     if isinstance(novice, MLPNoviceConfig):  # from pixels: the MLP on the encoder's latents
-        feature = make_pixel_encoder(encoder, env) if pixels else make_feature(novice.features)
-        input_dim = feature.latent_dim if pixels else feature.out_features
+        if pixels:
+            feature = make_pixel_encoder(encoder, env, aux_dim)
+            input_dim = feature.latent_dim
+        else:
+            feature, input_dim = state_inputs()
         return MLPLearner(
-            input_dim, 1, feature=feature, num_cells=novice.num_cells, epochs=novice.epochs, lr=novice.lr,
+            input_dim, action_dim, feature=feature, num_cells=novice.num_cells, epochs=novice.epochs, lr=novice.lr,
             action_mapping=mapping, in_key=in_key,
         )
     gp_cfg = novice.for_pixels() if pixels else novice
@@ -158,10 +222,10 @@ def make_learner(
     if pixels:
         check_gp_buffers(gp_cfg, env)
         encoder = EncoderConfig.from_dict(encoder)
-        feature = make_pixel_encoder(encoder, env)
-        input_dim = feature.latent_dim
+        feature = make_pixel_encoder(encoder, env, aux_dim)
+        input_dim, obs_shape = feature.latent_dim, env.pixel_shape
         if encoder.state_weight > 0:
-            learner_options.update(aux_key="observation", aux_transform=make_feature("paper"))
+            learner_options.update(aux_key="observation", aux_transform=state_feature)
         if encoder.ssl_weight > 0:
             learner_options["pairs_key"] = ("next", "pixels")
         learner_options.update(
@@ -169,13 +233,12 @@ def make_learner(
             feature_fit_options=encoder.fit_options().to_dict(),
         )
     else:
-        feature = make_feature(gp_cfg.features)
-        input_dim = feature.out_features
+        (feature, input_dim), obs_shape = state_inputs(), interface.obs_shape
     gp = GPPolicy(
-        input_dim, 1, in_keys=[in_key], feature=feature, obs_shape=env.obs_shape, device=device,
+        input_dim, action_dim, in_keys=[in_key], feature=feature, obs_shape=obs_shape, device=device,
         config=gp_cfg.gp_options().replace(action_mapping=mapping),
     )
-    return GPLearner(gp, condition_online=gp_cfg.condition_online, mirror=gp_cfg.mirror, **learner_options)
+    return GPLearner(gp, condition_online=gp_cfg.condition_online, mirror=mirror, **learner_options)
 
 
 def make_dataset(
@@ -200,7 +263,7 @@ def make_dataset(
         (2000, 'drop_oldest')
     """
     cfg = DatasetConfig.from_dict(cfg)
-    keys = [input_key] if input_key == "observation" else [input_key, "observation"]
+    keys = [input_key, "observation"] if input_key == "pixels" else [input_key]
     keys += [k for k in extra_keys if k not in keys]
     if cfg.max_size is None:
         max_size = total_frames if total_frames is not None else 5000
@@ -219,6 +282,41 @@ def make_dataset(
     return LabelledReplayBuffer(max_size=max_size, input_keys=keys, label_mode=cfg.label_mode, when_full=cfg.when_full)
 
 
+def make_task_env(
+    task: TaskConfig | Mapping | None = None,
+    env: EnvConfig | Mapping | None = None,
+    *,
+    seed: int | None = None,
+    max_steps: int = 500,
+    random_action_prob: float = 0.0,
+) -> EnvBase:
+    """One env of the task, observed as the ``env`` group says (state, or stacked frames).
+
+    Cart-pole is :func:`~torchrl_devdagger.envs.make_cartpole_env`; another gymnasium id is
+    :func:`~torchrl_devdagger.envs.task_env.make_gym_env`; ``task.env._target_`` is your factory, through
+    :func:`~torchrl_devdagger.envs.task_env.make_user_env` (a ``StepCounter`` is added if missing).
+
+    Examples:
+        >>> env = make_task_env({"name": "pendulum", "env": {"id": "Pendulum-v1"}, "expert": "pendulum_swingup",
+        ...                      "features": None, "symmetry": None, "metric": "return"}, seed=0, max_steps=200)
+        >>> env.rollout(5)["observation"].shape
+        torch.Size([5, 3])
+    """
+    task, env = TaskConfig.from_dict(task), EnvConfig.from_dict(env)
+    options = dict(max_steps=max_steps, random_action_prob=random_action_prob, seed=seed, on_nonfinite=env.on_nonfinite)
+    if task.is_cartpole:
+        return make_cartpole_env(continuous=task.continuous_cartpole, **options, **{
+            k: v for k, v in env.env_kwargs().items() if k != "on_nonfinite"})
+    pixels = dict(from_pixels=env.from_pixels, frame_size=env.frame_size, frames=env.frames)
+    if task.custom_env:
+        kwargs = {k: v for k, v in task.env.items() if k != "_target_"}
+        return make_user_env(task.env["_target_"], factory_kwargs=kwargs, **pixels, **options)
+    gym_kwargs = {k: v for k, v in task.env.items() if k != "id"}
+    if env.from_pixels:
+        gym_kwargs.setdefault("render_mode", "rgb_array")
+    return make_gym_env(task.env["id"], gym_kwargs=gym_kwargs, device=env.device, **pixels, **options)
+
+
 def make_training_env(
     cfg: RecipeConfig,
     expert,
@@ -226,32 +324,35 @@ def make_training_env(
     *,
     seeds: list[int] | None = None,
     on_label: Callable | None = None,
+    interface: TaskInterface | None = None,
 ) -> EnvBase:
-    """The collection env of a run: cart-pole at the protocol's cap, then the expert-query transform.
+    """The collection env of a run: the task's env at the protocol's cap, then the expert-query transform.
 
     With ``collector.num_envs > 1`` it is a fleet: a :class:`~torchrl.envs.SerialEnv` of copies, each
     with its own seed and step counter, and the query transform once over the batch (the gate sees
     the envs of a step together). ``seeds`` (default :func:`training_env_seeds`) are the envs' seeds.
     ``collector.random_action_prob`` replaces the executed action by a uniform random one that often
-    (DART-style noise); labels stay the expert's commands.
+    (DART-style noise); labels stay the expert's. ``interface`` (default :func:`probe`) gives the
+    label's shape.
     """
     num_envs = cfg.collector.num_envs if seeds is None else len(seeds)
     seeds = training_env_seeds(cfg.seed, num_envs) if seeds is None else [int(s) for s in seeds]
-    options = dict(max_steps=cfg.protocol.max_steps, random_action_prob=cfg.collector.random_action_prob, **cfg.env.env_kwargs())
+    options = dict(max_steps=cfg.protocol.max_steps, random_action_prob=cfg.collector.random_action_prob)
     if num_envs == 1:
-        env = make_cartpole_env(seed=seeds[0], **options)
+        env = make_task_env(cfg.task, cfg.env, seed=seeds[0], **options)
     else:
-        env = TransformedEnv(SerialEnv(num_envs, [functools.partial(make_cartpole_env, seed=s, **options) for s in seeds]))
-    label_shape = (1,)
+        env = TransformedEnv(SerialEnv(num_envs, [functools.partial(make_task_env, cfg.task, cfg.env, seed=s, **options) for s in seeds]))
+    interface = probe(cfg.task, cfg.env, make_expert(cfg.expert, cfg.task)) if interface is None else interface
     env.append_transform(
-        ExpertQueryTransform(expert, gate, execute_expert=cfg.collector.execute_expert, label_shape=label_shape, on_label=on_label)
+        ExpertQueryTransform(expert, gate, execute_expert=cfg.collector.execute_expert, label_shape=interface.label_shape,
+                             on_label=on_label)
     )
     return env
 
 
 def _worker_env(cfg: dict[str, Any], seeds: list[int], gate_seed: int) -> EnvBase:
     cfg = RecipeConfig.from_dict(cfg)
-    return make_training_env(cfg, make_expert(cfg.expert, continuous=cfg.env.continuous), make_gate(cfg.gate, seed=gate_seed), seeds=seeds)
+    return make_training_env(cfg, make_expert(cfg.expert, cfg.task), make_gate(cfg.gate, seed=gate_seed), seeds=seeds)
 
 
 def make_training_env_fns(cfg: RecipeConfig) -> list[Callable[[], EnvBase]]:
@@ -270,14 +371,27 @@ def make_training_env_fns(cfg: RecipeConfig) -> list[Callable[[], EnvBase]]:
     ]
 
 
-def make_eval_env_fn(cfg: RecipeConfig) -> Callable[[int], EnvBase]:
-    """``seed -> env`` for evaluation: the protocol's cap and evaluation noise."""
-    options = dict(max_steps=cfg.protocol.max_steps, random_action_prob=cfg.protocol.eval_random_action_prob, **cfg.env.env_kwargs())
+def make_eval_env_fn(cfg: RecipeConfig, *, from_pixels: bool | None = None) -> Callable[[int], EnvBase]:
+    """``seed -> env`` for evaluation: the task's env at the protocol's cap and evaluation noise
+    (``from_pixels``: override ``env.from_pixels``, e.g. ``False`` for the expert's state env)."""
+    env = cfg.env if from_pixels is None else cfg.env.replace(from_pixels=from_pixels)
+    return functools.partial(_eval_env, cfg.task, env, cfg.protocol.max_steps, cfg.protocol.eval_random_action_prob)
 
-    def make(seed: int) -> EnvBase:
-        return make_cartpole_env(seed=seed, **options)
 
-    return make
+def _eval_env(task: TaskConfig, env: EnvConfig, max_steps: int, random_action_prob: float, seed: int) -> EnvBase:
+    return make_task_env(task, env, seed=seed, max_steps=max_steps, random_action_prob=random_action_prob)
+
+
+def make_success_fn(task: TaskConfig | Mapping | None):
+    """The task's success rule (``task.success``) as ``episode -> bool``, or ``None``."""
+    from torchrl_devdagger.evaluation import metrics  # the evaluation package imports the factories' configs only
+
+    task = TaskConfig.from_dict(task)
+    if task.success is None:
+        return None
+    if task.success == "reached_goal":
+        return metrics.success_reached_goal
+    return metrics.success_return_at_least(task.success["return_at_least"])
 
 
 def make_logger(cfg: LoggerConfig | Mapping | None, run_dir: str | Path, state: Mapping[str, Any] | None = None):

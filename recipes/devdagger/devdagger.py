@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -27,7 +28,7 @@ import torch
 from torchrl_devdagger.config import RecipeConfig
 from torchrl_devdagger.dagger import DAggerTrainer, EnvSnapshot, GPLearner, RunCheckpoint, make_collector
 from torchrl_devdagger.dagger.trainer import BATCHED_RESUME_ERROR, WORKERS_RESUME_ERROR
-from torchrl_devdagger.evaluation import evaluate_policy
+from torchrl_devdagger.evaluation import evaluate_policy, normalized_score, plot_learning_curve, plot_query_timeline
 from torchrl_devdagger.evaluation.curve import LearningCurve, curve_frames
 from torchrl_devdagger.evaluation.diagnostics import run_diagnostics
 from torchrl_devdagger.factories import (
@@ -38,8 +39,10 @@ from torchrl_devdagger.factories import (
     make_gate,
     make_learner,
     make_logger,
+    make_success_fn,
     make_training_env,
     make_training_env_fns,
+    probe,
     training_env_seeds,
 )
 
@@ -60,22 +63,24 @@ def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     checkpoint = RunCheckpoint(run_dir) if cfg.resume else None
 
     # ---- make the expert and gate (in the env), the novice, the dataset and the logger
-    continuous = cfg.env.continuous
+    interface = probe(cfg.task, cfg.env)  # the task's label and action shapes, from one reset and one expert call
     if cfg.collector.in_process:
-        env = make_training_env(cfg, make_expert(cfg.expert, continuous=continuous), make_gate(cfg.gate, seed=cfg.seed))
+        env = make_training_env(cfg, make_expert(cfg.expert, cfg.task), make_gate(cfg.gate, seed=cfg.seed), interface=interface)
         env.append_transform(EnvSnapshot())  # what a checkpoint needs to resume exactly
         if checkpoint is not None:
             checkpoint.restore_env(env)  # the collector's first reset continues the killed run's episode
     else:
         env = make_training_env_fns(cfg)  # one picklable factory per worker
-    learner = make_learner(cfg.novice, env=cfg.env, encoder=cfg.encoder, device=cfg.device, seed=cfg.seed)
+    learner = make_learner(cfg.novice, env=cfg.env, encoder=cfg.encoder, task=cfg.task, interface=interface,
+                           device=cfg.device, seed=cfg.seed)
     pairs_key = getattr(learner, "pairs_key", None)
-    dataset = make_dataset(cfg.dataset, input_key=cfg.env.input_key, total_frames=cfg.total_frames,
+    dataset = make_dataset(cfg.dataset, input_key=cfg.input_key, total_frames=cfg.total_frames,
                            extra_keys=(pairs_key,) if pairs_key is not None else (), learner=learner,
                            labels_between_refits=cfg.labels_between_refits)
     logger = make_logger(cfg.logger, run_dir)
     make_eval_env = make_eval_env_fn(cfg)
     seeds = eval_seeds(cfg.seed, cfg.protocol.eval_episodes)
+    success = make_success_fn(cfg.task)  # the task's success rule (None: it has none)
 
     # ---- make the collector: TorchRL's, running the novice; the env's query transform labels
     collector = make_collector(
@@ -86,13 +91,14 @@ def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     )
     trainer = DAggerTrainer(
         collector, learner, dataset, total_frames=cfg.total_frames, refit_every=cfg.refit_every,
-        num_envs=cfg.collector.all_envs, input_key=cfg.env.input_key, logger=logger, run_dir=run_dir,
+        num_envs=cfg.collector.all_envs, input_key=cfg.input_key, logger=logger, run_dir=run_dir,
         checkpoint=checkpoint,
     )
     curve = None
     if cfg.evaluation.curve_points:
         at = curve_frames(cfg.evaluation.curve_points, cfg.total_frames, cfg.frames_per_batch)
-        curve = LearningCurve(make_eval_env, eval_seeds(cfg.seed, cfg.evaluation.curve_episodes), cfg.protocol.max_steps, at)
+        curve = LearningCurve(make_eval_env, eval_seeds(cfg.seed, cfg.evaluation.curve_episodes), cfg.protocol.max_steps, at,
+                              success=success)
 
     # ---- collect: labels to the dataset, a refit when due, weights to the workers, log, checkpoint
     bar = _progress_bar(cfg.total_frames, trainer.frames) if cfg.progress else None
@@ -120,19 +126,22 @@ def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     train = trainer.result
 
     # ---- evaluate the novice, the expert and a random policy on the same seeds, disjoint from training
-    stats = {"novice": evaluate_policy(learner.policy, make_eval_env, seeds, cfg.protocol.max_steps)}
+    max_steps = cfg.protocol.max_steps
+    stats = {"novice": evaluate_policy(learner.policy, make_eval_env, seeds, max_steps, success=success)}
     if cfg.evaluation.baselines:
-        expert = make_expert(cfg.expert, continuous=continuous)
-        stats["expert"] = evaluate_policy(expert, make_eval_env, seeds, cfg.protocol.max_steps, reset_policy=expert.reset)
-        stats["random"] = evaluate_policy(None, make_eval_env, seeds, cfg.protocol.max_steps)
+        expert = make_expert(cfg.expert, cfg.task)
+        stats["expert"] = evaluate_policy(expert, make_eval_env, seeds, max_steps, reset_policy=getattr(expert, "reset", None),
+                                          success=success)
+        stats["random"] = evaluate_policy(None, make_eval_env, seeds, max_steps, success=success)
     if logger is not None:
         for name, s in stats.items():
             logger.log_scalar(f"eval/{name}_balanced_duration", s.mean_balanced_duration, step=train.frames)
+            logger.log_scalar(f"eval/{name}_return", s.mean_return, step=train.frames)
 
     # ---- results: results.json (last, and whole: it marks a finished run) and novice.pt
     results = _results(cfg, train, stats, seeds)
     if isinstance(learner, GPLearner):
-        results["calibration"] = run_diagnostics(cfg, learner, dataset, run_dir)
+        results["calibration"] = run_diagnostics(cfg, learner, dataset, run_dir, interface)
         gp = learner.module
         results["novice_hyperparameters"] = {
             "outputscale": gp.outputscale.tolist(), "noise": gp.noise.tolist(),
@@ -142,6 +151,9 @@ def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     else:
         _write_atomically(run_dir / "novice.pt", lambda path: torch.save(learner.module.state_dict(), path))
     _write_atomically(run_dir / "results.json", lambda path: path.write_text(json.dumps(results, indent=2)))
+    if cfg.evaluation.figures:  # the task metric against labels, and the labels and gate score against steps
+        plot_learning_curve(results, run_dir / "curves.png", metric=_metric_key(cfg))
+        plot_query_timeline(train.query_timeline, run_dir / "queries.png")
     if cfg.collector.in_process:
         env.close(raise_if_closed=False)  # the collector may have closed it
     return results
@@ -151,19 +163,29 @@ def _results(cfg: RecipeConfig, train, stats, seeds) -> dict[str, Any]:
     """The run's ``results.json``: labels, the evaluations, the collection's figures and the config."""
     novice = stats["novice"]
     final = {"frames": train.frames, "expert_labels": train.expert_labels, "mean_balanced_duration": novice.mean_balanced_duration,
-             "ci95": novice.ci95, "episodes": len(novice.episode_lengths)}
+             "ci95": novice.ci95, "mean_return": novice.mean_return, "return_ci95": novice.return_ci95,
+             "episodes": len(novice.episode_lengths)}
+    if novice.success_rate is not None:
+        final["success_rate"] = novice.success_rate
+    extra = {}
+    if "expert" in stats:  # paired: the three policies on the same evaluation seeds
+        extra["normalized_score"] = normalized_score(novice, stats["expert"], stats["random"])
     return {
+        "task": cfg.task.name,
+        "metric": cfg.task.metric,
         "protocol": cfg.protocol.name,
         "seed": cfg.seed,
         "expert_labels": train.expert_labels,
         "forced_labels": train.forced_labels,
         "self_labels": train.self_labels,
         **{name: s.to_dict() for name, s in stats.items()},
+        **extra,
         "train": {
             **{k: getattr(train, k) for k in ("frames", "expert_steps", "context_switches", "refits", "failed_fits",
                                                "refit_seconds", "episode_lengths", "thresholds", "labels_per_batch",
                                                "num_envs", "labels_per_env", "novice_steps_per_env", "denied_queries",
-                                               "denied_per_env", "max_labels_per_step")},
+                                               "denied_per_env", "max_labels_per_step", "episode_returns",
+                                               "query_timeline")},
             "wall_seconds": train.wall_seconds,
             "query_rate": train.expert_labels / max(train.frames, 1),
             "warmup_steps": cfg.gate.warmup_steps,
@@ -178,14 +200,23 @@ def _results(cfg: RecipeConfig, train, stats, seeds) -> dict[str, Any]:
     }
 
 
+def _metric_key(cfg: RecipeConfig) -> str:
+    return "mean_balanced_duration" if cfg.task.metric == "balanced_duration" else "mean_return"
+
+
 def format_table(results: dict[str, Any]) -> str:
-    """The run's evaluation table as aligned text."""
-    rows = [("policy", "balanced duration", "95% CI", "episodes", "expert labels")]
+    """The run's evaluation table as aligned text, in the task's metric (``results["metric"]``)."""
+    by_return = results.get("metric", "balanced_duration") == "return"
+    mean, ci = ("mean_return", "return_ci95") if by_return else ("mean_balanced_duration", "ci95")
+    success = any(results.get(name, {}).get("success_rate") is not None for name in ("novice", "expert", "random"))
+    rows = [("policy", "return" if by_return else "balanced duration", "95% CI", "episodes", "expert labels")
+            + (("success",) if success else ())]
     for name in ("novice", "expert", "random"):
         if name in results:
             s = results[name]
             labels = str(results["expert_labels"]) if name == "novice" else "-"
-            rows.append((name, f"{s['mean_balanced_duration']:.1f}", f"+-{s['ci95']:.1f}", str(len(s["episode_lengths"])), labels))
+            row = (name, f"{s[mean]:.1f}", f"+-{s[ci]:.1f}", str(len(s["episode_lengths"])), labels)
+            rows.append(row + ((f"{s['success_rate']:.0%}" if s.get("success_rate") is not None else "-",) if success else ()))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(row, widths)) for row in rows)
 
@@ -214,6 +245,8 @@ def main() -> None:
     from torchrl_devdagger.config.store import register_configs
 
     register_configs()
+    if os.getcwd() not in sys.path:  # a task's own factories (task.env._target_, ...) may live where the run starts
+        sys.path.insert(0, os.getcwd())
 
     @hydra.main(config_path="../conf", config_name="devdagger", version_base=None)
     def app(dict_cfg: DictConfig) -> None:
@@ -226,6 +259,8 @@ def main() -> None:
                  f"{train['frames']} env steps ({train['frames'] // train['num_envs']} collection steps of {train['num_envs']} envs)")
         print(f"\n{name}, {results['protocol']} protocol, seed {results['seed']}: {steps} in {train['wall_seconds']:.1f} s")
         print(format_table(results))
+        if "normalized_score" in results:
+            print(f"normalized score (novice - random) / (expert - random): {results['normalized_score']:.2f}")
         if train["num_envs"] > 1:
             print(f"{train['num_envs']} envs: expert labels per env {train['labels_per_env']}, novice-step share per env "
                   f"{[round(x, 2) for x in train['novice_share_per_env']]}, {train['denied_queries']} queries denied by the budget")

@@ -8,7 +8,7 @@ from typing import Any, ClassVar, TypeVar
 
 from torchrl_devdagger._validation import check_positive
 
-__all__ = ["ConfigBase", "as_group", "check_non_negative", "check_numbers"]
+__all__ = ["ConfigBase", "as_group", "check_device", "check_non_negative", "check_numbers"]
 
 C = TypeVar("C", bound="ConfigBase")
 
@@ -94,3 +94,20 @@ def check_numbers(name: str, value: Any, *, positive: bool = True) -> list[float
             raise ValueError(f"{label}={v!r} is not allowed: it must be a finite number.")
         out.append(float(v))
     return out
+
+
+def check_device(name: str, value: Any) -> str:
+    """``value`` as a device string torch knows and this machine has (``cpu``, ``cuda``, ``cuda:<i>``, ``mps``)."""
+    import torch
+
+    try:
+        device = torch.device(value) if isinstance(value, str) and value else None
+    except (RuntimeError, ValueError):
+        device = None
+    if device is None:
+        raise ValueError(f"{name}={value!r} is not allowed: a device such as cpu, cuda or cuda:0.")
+    if device.type == "cuda" and not (torch.cuda.is_available() and (device.index or 0) < torch.cuda.device_count()):
+        raise ValueError(f"{name}={value!r} is not allowed: this machine has {torch.cuda.device_count()} CUDA device(s); use cpu.")
+    if device.type not in ("cpu", "cuda", "mps"):
+        raise ValueError(f"{name}={value!r} is not allowed: cpu, cuda, cuda:<index> or mps.")
+    return str(value)

@@ -1,14 +1,13 @@
-"""The ``env``, ``expert`` and ``protocol`` groups: the task a recipe runs, who labels it, how it is evaluated."""
+"""The ``env``, ``expert`` and ``protocol`` groups: how the task's env is observed, who labels it, how it is evaluated."""
 from __future__ import annotations
 
 import dataclasses
 from typing import Any, ClassVar, Optional
 
 from torchrl_devdagger._validation import check_bool, check_choice, check_int, check_positive, check_probability
-from torchrl_devdagger.config._base import ConfigBase
+from torchrl_devdagger.config._base import ConfigBase, as_group, check_device
 
 __all__ = [
-    "ENV_NAMES",
     "EXPERT_NAMES",
     "NONFINITE_MODES",
     "PROTOCOLS",
@@ -19,44 +18,35 @@ __all__ = [
     "ProtocolConfig",
 ]
 
-#: Env names the recipes take, and whether each is the continuous-force cart-pole.
-ENV_NAMES = {
-    "CartPole-v1": False,
-    "cartpole": False,
-    "torchrl_devdagger/ContinuousCartPole-v1": True,
-    "ContinuousCartPole-v1": True,
-    "continuous_cartpole": True,
-}
 #: How pixel frames are made: gymnasium's pygame renderer + resize, or drawn from the state in torch.
 RENDERERS = ("gymnasium", "fast")
 #: What a nan/inf in the state does: stop the run, or end that episode and go on.
 NONFINITE_MODES = ("raise", "skip_episode")
-#: The evaluation protocols (presets in :data:`PROTOCOLS`).
-PROTOCOL_NAMES = ("paper", "standard")
-#: The cart-pole experts.
-EXPERT_NAMES = ("pid", "pd", "lqr")
+#: The evaluation protocols (presets in :data:`PROTOCOLS`): cart-pole's two, and one per shipped task.
+PROTOCOL_NAMES = ("paper", "standard", "pendulum", "mountain_car", "lunar_lander")
+#: The shipped experts (which env each is for: :data:`~torchrl_devdagger.config.task.TASK_EXPERTS`).
+EXPERT_NAMES = ("pid", "pd", "lqr", "pendulum_swingup", "mountain_car", "lunar_lander_heuristic")
 MAX_FRAMES = 16
 MAX_FRAME_SIZE = 1024
 
 
 @dataclasses.dataclass
 class EnvConfig(ConfigBase):
-    """The ``env`` group: the cart-pole env a run collects and is evaluated on.
+    """The ``env`` group: how the task's env (``task.env``) is observed and run.
 
     Attributes:
-        name: ``CartPole-v1`` (discrete action) or ``ContinuousCartPole-v1`` (and aliases, see ``ENV_NAMES``).
         from_pixels: the novice sees two stacked rendered frames (``"pixels"``), not the state.
         frame_size: side of the square frames, in [8, 1024].
         frames: frames stacked on the channel axis, in [1, 16].
-        crop: ``null`` (the whole frame), ``cart`` (the band holding the cart and pole) or ``[top, left, height, width]``.
-        renderer: ``gymnasium`` (its pygame renderer) or ``fast`` (torch, drawn from the state).
+        crop: ``null`` (the whole frame), ``cart`` (the band holding the cart and pole) or ``[top, left, height, width]``
+            (cart-pole only).
+        renderer: ``gymnasium`` (its pygame renderer) or ``fast`` (torch, drawn from the cart-pole state).
         on_nonfinite: a nan/inf state: ``raise`` (stop, naming the step) or ``skip_episode``.
         device: where the env runs (``null``: the CPU).
     """
 
     _group: ClassVar[str] = "env"
 
-    name: str = "CartPole-v1"
     from_pixels: bool = False
     frame_size: int = 64
     frames: int = 2
@@ -67,7 +57,6 @@ class EnvConfig(ConfigBase):
 
     def validate(self) -> None:
         name = self.label
-        self.name = check_choice(name("name"), self.name, ENV_NAMES)
         self.from_pixels = check_bool(name("from_pixels"), self.from_pixels)
         self.frame_size = check_int(name("frame_size"), self.frame_size, minimum=8, maximum=MAX_FRAME_SIZE)
         self.frames = check_int(name("frames"), self.frames, minimum=1, maximum=MAX_FRAMES)
@@ -78,6 +67,8 @@ class EnvConfig(ConfigBase):
         elif self.crop is not None and self.crop != "cart":
             raise ValueError(f"{name('crop')}={self.crop!r} is not allowed: null, 'cart' or [top, left, height, width].")
         self.renderer = check_choice(name("renderer"), self.renderer, RENDERERS)
+        if self.device is not None:
+            self.device = check_device(name("device"), self.device)
         if self.on_nonfinite not in NONFINITE_MODES:
             raise ValueError(
                 f"{name('on_nonfinite')}={self.on_nonfinite!r} is not allowed: choose one of "
@@ -85,24 +76,24 @@ class EnvConfig(ConfigBase):
                 "end that episode and go on)."
             )
 
-    @property
-    def continuous(self) -> bool:
-        """Whether the env is the continuous-force cart-pole."""
-        return ENV_NAMES[self.name]
+    @classmethod
+    def from_dict(cls, cfg: Any = None, **overrides: Any) -> "EnvConfig":
+        data = {**as_group(cls._group, cfg), **overrides}
+        if "name" in data:
+            raise ValueError(
+                f"env.name={data['name']!r} is not allowed: the env is the task's (task=cartpole, continuous_cartpole, "
+                "pendulum_swingup, lunar_lander, mountain_car, or task.env.id=<gymnasium id> / task.env._target_=<factory>)."
+            )
+        return super().from_dict(data)
 
     @property
-    def input_key(self) -> str:
-        """The entry the novice reads: ``"pixels"`` for a visual run, ``"observation"`` (the state) otherwise."""
-        return "pixels" if self.from_pixels else "observation"
-
-    @property
-    def obs_shape(self) -> tuple[int, ...]:
-        """The shape of what the novice reads."""
-        return (3 * self.frames, self.frame_size, self.frame_size) if self.from_pixels else (4,)
+    def pixel_shape(self) -> tuple[int, ...]:
+        """The shape of the stacked frames a visual novice reads (``"pixels"``)."""
+        return (3 * self.frames, self.frame_size, self.frame_size)
 
     def env_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of :func:`~torchrl_devdagger.envs.make_cartpole_env` this group sets."""
-        kwargs: dict[str, Any] = {"from_pixels": self.from_pixels, "continuous": self.continuous}
+        kwargs: dict[str, Any] = {"from_pixels": self.from_pixels}
         if self.from_pixels:
             kwargs.update(frame_size=self.frame_size, frames=self.frames, crop=self.crop, renderer=self.renderer)
         kwargs["on_nonfinite"] = self.on_nonfinite
@@ -113,22 +104,24 @@ class EnvConfig(ConfigBase):
 
 @dataclasses.dataclass
 class ExpertConfig(ConfigBase):
-    """The ``expert`` group.
+    """The ``expert`` group: how the task's expert (``task.expert``) is called.
 
     Attributes:
-        name: ``pid`` (the paper's), ``pd`` or ``lqr``.
+        name: ``null`` (the task's expert) or a shipped expert for the task's env: ``pid`` (the paper's),
+            ``pd`` or ``lqr`` on cart-pole, ``pendulum_swingup``, ``mountain_car``, ``lunar_lander_heuristic``.
         timeout_s: seconds one expert call may take (> 0) before it counts as failed; ``null``: no limit.
         retries: attempts after a failed call (then querying stops and the labels so far are kept).
     """
 
     _group: ClassVar[str] = "expert"
 
-    name: str = "pid"
+    name: Optional[str] = None
     timeout_s: Optional[float] = None
     retries: int = 0
 
     def validate(self) -> None:
-        self.name = check_choice(self.label("name"), self.name, EXPERT_NAMES)
+        if self.name is not None:
+            self.name = check_choice(self.label("name"), self.name, EXPERT_NAMES)
         if self.timeout_s is not None:
             try:
                 self.timeout_s = check_positive(self.label("timeout_s"), self.timeout_s)
@@ -180,4 +173,13 @@ PROTOCOLS = {
     # CartPole-v1 as shipped: 500-step episodes, no noise, 20 evaluation episodes
     "standard": ProtocolConfig("standard", max_steps=500, eval_random_action_prob=0.0, eval_episodes=20,
                                train_frames=1000, bc_demo_steps=500, visual_bc_demo_steps=1000),
+    # Pendulum-v1 swing-up: gymnasium's 200-step episodes from random initial states, 10 training episodes
+    "pendulum": ProtocolConfig("pendulum", max_steps=200, eval_random_action_prob=0.0, eval_episodes=20,
+                               train_frames=2000, bc_demo_steps=1000, visual_bc_demo_steps=2000),
+    # MountainCar-v0: gymnasium's 200-step cap (an episode that reaches the goal ends sooner)
+    "mountain_car": ProtocolConfig("mountain_car", max_steps=200, eval_random_action_prob=0.0, eval_episodes=20,
+                                   train_frames=2000, bc_demo_steps=1000, visual_bc_demo_steps=2000),
+    # LunarLander-v3 (continuous): gymnasium's 1000-step cap; a landing takes 200-400 steps
+    "lunar_lander": ProtocolConfig("lunar_lander", max_steps=1000, eval_random_action_prob=0.0, eval_episodes=20,
+                                   train_frames=3000, bc_demo_steps=1500, visual_bc_demo_steps=3000),
 }

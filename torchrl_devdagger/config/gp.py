@@ -8,9 +8,26 @@ from typing import Any, ClassVar, List, Optional
 from torchrl_devdagger._validation import check_bool, check_choice, check_int, check_positive
 from torchrl_devdagger.config._base import ConfigBase, check_numbers
 
-__all__ = ["GPConfig", "ACTION_MAPPINGS", "GP_MEANS", "GP_OBJECTIVES", "INPUT_NORMALIZATIONS", "LENGTHSCALE_PRIORS"]
+__all__ = [
+    "GPConfig",
+    "ACTION_MAPPINGS",
+    "GP_MEANS",
+    "GP_OBJECTIVES",
+    "INPUT_NORMALIZATIONS",
+    "LENGTHSCALE_PRIORS",
+    "check_action_mapping",
+]
 
-ACTION_MAPPINGS = ("identity", "discrete")
+#: How a novice's mean ``loc`` ``[*batch, action_dim]`` becomes the env action:
+#:
+#: - ``identity``: ``action = loc``, float ``[*batch, action_dim]``, a continuous action of any
+#:   dimension (the env clips it to its bounds).
+#: - ``discrete``: ``action = loc > 0``, int64 ``[*batch]``: two actions from ONE output (cart-pole's
+#:   sign of a continuous command); needs ``action_dim == 1``.
+#: - ``argmax``: ``action = loc.argmax(-1)``, int64 ``[*batch]`` (TorchRL's categorical encoding): K
+#:   actions from K outputs, each regressing one entry of the expert's one-hot label (float
+#:   ``[*batch, K]``); needs ``action_dim == K >= 2``.
+ACTION_MAPPINGS = ("identity", "discrete", "argmax")
 GP_MEANS = ("constant", "linear")
 GP_OBJECTIVES = ("fast", "gpytorch")
 INPUT_NORMALIZATIONS = ("data", "none")
@@ -22,7 +39,12 @@ class GPConfig(ConfigBase):
     """Options of :class:`~torchrl_devdagger.modules.GPPolicy` (``GPPolicy(..., config=GPConfig(...))`` or keywords).
 
     Attributes:
-        action_mapping: ``identity`` (``action = loc``) or ``discrete`` (``action = loc > 0``).
+        action_mapping: how the mean ``loc`` ``[*batch, action_dim]`` becomes the action (see
+            ``ACTION_MAPPINGS``): ``identity`` (``action = loc``, float ``[*batch, action_dim]``: a continuous
+            action of any dimension), ``discrete`` (``action = loc > 0``, int64 ``[*batch]``: two actions
+            from one output, ``action_dim=1``) or ``argmax`` (``action = loc.argmax(-1)``, int64 ``[*batch]``:
+            K actions from K >= 2 outputs regressing the expert's one-hot label, ``action_dim=K``).
+            The pairing with ``action_dim`` is checked when the novice is built (:func:`check_action_mapping`).
         mean: GP prior mean, ``constant`` or ``linear``.
         mean_bias: with ``mean=linear``, whether the mean has a learned offset (``false``: through the origin).
         capacity: the most training points (the buffers are allocated in full).
@@ -149,3 +171,38 @@ class GPConfig(ConfigBase):
                 f"{self.max_exact_points}: inducing_points must not exceed max_exact_points (the sparse GP is used only "
                 "for more points than max_exact_points, and its inducing inputs are chosen among the training inputs)."
             )
+
+
+def check_action_mapping(owner: str, action_mapping: str, action_dim: int) -> str:
+    """Returns ``action_mapping`` if it is one of ``ACTION_MAPPINGS`` and fits ``action_dim`` outputs.
+
+    ``owner`` names the novice in the message (``"GPPolicy"``, ``"MLPLearner"``, ...).
+
+    Raises:
+        ValueError: for an unknown mapping, ``argmax`` with fewer than two outputs, or ``discrete``
+            with other than one output, naming the field, the values and what to do.
+
+    Examples:
+        >>> check_action_mapping("GPPolicy", "argmax", 3)
+        'argmax'
+        >>> check_action_mapping("GPPolicy", "argmax", 1)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: GPPolicy(action_mapping)='argmax' with action_dim=1 is not allowed: ...
+    """
+    field = f"{owner}(action_mapping)"
+    action_mapping = check_choice(field, action_mapping, ACTION_MAPPINGS)
+    if action_mapping == "argmax" and action_dim < 2:
+        raise ValueError(
+            f"{field}='argmax' with action_dim={action_dim} is not allowed: argmax picks one of K >= 2 "
+            "outputs (one per action, each regressing the expert's one-hot label). Set action_dim=K, the "
+            "number of actions, with one-hot float labels [*, K]; for two actions from one signed output use "
+            "action_mapping='discrete' (action = loc > 0)."
+        )
+    if action_mapping == "discrete" and action_dim != 1:
+        raise ValueError(
+            f"{field}='discrete' with action_dim={action_dim} is not allowed: 'discrete' maps ONE output to two "
+            "actions (action = loc > 0). Set action_dim=1, or for K actions use action_mapping='argmax' with "
+            f"action_dim=K (one-hot labels), or action_mapping='identity' for a continuous {action_dim}-d action."
+        )
+    return action_mapping

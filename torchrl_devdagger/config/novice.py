@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, ClassVar, Dict, List
+from typing import Any, ClassVar, Dict, List, Optional
 
 from torchrl_devdagger._validation import check_bool, check_choice, check_int, check_positive
 from torchrl_devdagger.config._base import ConfigBase, as_group, check_non_negative
@@ -36,6 +36,16 @@ MAX_MEMBERS = 100
 MAX_ENCODER_WIDTH = 1024  # encoder.latent_dim and encoder.channels
 
 
+def _features(name: str, value: Any) -> Optional[str]:
+    """``null`` (the task's feature step, ``task.features``) or a cart-pole name of :data:`FEATURES`."""
+    return None if value is None else check_choice(name, value, FEATURES)
+
+
+def _mirror(name: str, value: Any) -> Optional[bool]:
+    """``null`` (mirror where the task has a symmetry, ``task.symmetry``) or a bool."""
+    return None if value is None else check_bool(name, value)
+
+
 def _layers(name: str, value: Any) -> List[int]:
     if not isinstance(value, (list, tuple)):
         raise ValueError(f"{name}={value!r} is not allowed: pass a list of layer sizes, e.g. [64, 64].")
@@ -48,27 +58,30 @@ class GPNoviceConfig(GPConfig):
 
     Attributes:
         kind: ``gp``.
-        features: the state feature step (``paper``: theta*100, theta_dot*10; ``state``: all four).
-        mirror: also condition on ``(-x, -u)`` for each label (cart-pole's odd symmetry; no extra query).
+        features: ``null`` (the task's, ``task.features``) or a cart-pole feature step (``paper``: theta*100,
+            theta_dot*10; ``state``: all four).
+        mirror: also condition on ``(-x, -u)`` for each label (cart-pole's odd symmetry; no extra query);
+            ``null``: where the task has that symmetry (``task.symmetry``).
         condition_online: condition on each label the moment it is taken (hyperparameters refit per batch).
         pixels: overrides of the fields above for a visual novice (``env.from_pixels=true``).
 
-    ``action_mapping`` follows the env (``discrete`` for ``CartPole-v1``, ``identity`` for the continuous one).
+    ``action_mapping`` follows the task (``discrete`` for cart-pole's command, ``argmax`` for K actions,
+    ``identity`` for continuous ones).
     """
 
     _group: ClassVar[str] = "novice"
 
     kind: str = "gp"
-    features: str = "paper"
-    mirror: bool = False
+    features: Optional[str] = None
+    mirror: Optional[bool] = None
     condition_online: bool = True
     pixels: Dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def validate(self) -> None:
         super().validate()
         self.kind = check_choice(self.label("kind"), self.kind, ("gp",))
-        self.features = check_choice(self.label("features"), self.features, FEATURES)
-        self.mirror = check_bool(self.label("mirror"), self.mirror)
+        self.features = _features(self.label("features"), self.features)
+        self.mirror = _mirror(self.label("mirror"), self.mirror)
         self.condition_online = check_bool(self.label("condition_online"), self.condition_online)
         self.capacity = check_int(self.label("capacity"), self.capacity, minimum=1, maximum=MAX_GP_CAPACITY)
         self.inducing_points = check_int(self.label("inducing_points"), self.inducing_points, minimum=1, maximum=MAX_GP_CAPACITY)
@@ -99,7 +112,7 @@ class MLPNoviceConfig(ConfigBase):
 
     Attributes:
         kind: ``mlp``.
-        features: the state feature step (see ``FEATURES``).
+        features: ``null`` (the task's, ``task.features``) or a cart-pole feature step (see ``FEATURES``).
         num_cells: hidden layer sizes.
         epochs: full-batch Adam steps per refit.
         lr: Adam learning rate.
@@ -108,14 +121,14 @@ class MLPNoviceConfig(ConfigBase):
     _group: ClassVar[str] = "novice"
 
     kind: str = "mlp"
-    features: str = "paper"
+    features: Optional[str] = None
     num_cells: List[int] = dataclasses.field(default_factory=lambda: [64, 64])
     epochs: int = 300
     lr: float = 3e-3
 
     def validate(self) -> None:
         self.kind = check_choice(self.label("kind"), self.kind, ("mlp",))
-        self.features = check_choice(self.label("features"), self.features, FEATURES)
+        self.features = _features(self.label("features"), self.features)
         self.num_cells = _layers(self.label("num_cells"), self.num_cells)
         self.epochs = check_int(self.label("epochs"), self.epochs, minimum=1)
         self.lr = check_positive(self.label("lr"), self.lr)
@@ -127,23 +140,23 @@ class EnsembleNoviceConfig(MLPNoviceConfig):
 
     Attributes:
         members: MLPs, >= 2.
-        mirror: also train on ``(-x, -u)`` for each label.
+        mirror: also train on ``(-x, -u)`` for each label; ``null``: where the task has that symmetry.
     """
 
     kind: str = "ensemble"
     num_cells: List[int] = dataclasses.field(default_factory=lambda: [32, 32])
     epochs: int = 200
     members: int = 5
-    mirror: bool = False
+    mirror: Optional[bool] = None
 
     def validate(self) -> None:
         self.kind = check_choice(self.label("kind"), self.kind, ("ensemble",))
-        self.features = check_choice(self.label("features"), self.features, FEATURES)
+        self.features = _features(self.label("features"), self.features)
         self.num_cells = _layers(self.label("num_cells"), self.num_cells)
         self.epochs = check_int(self.label("epochs"), self.epochs, minimum=1)
         self.lr = check_positive(self.label("lr"), self.lr)
         self.members = check_int(self.label("members"), self.members, minimum=2, maximum=MAX_MEMBERS)
-        self.mirror = check_bool(self.label("mirror"), self.mirror)
+        self.mirror = _mirror(self.label("mirror"), self.mirror)
 
 
 _NOVICES: dict[str, type[ConfigBase]] = {"gp": GPNoviceConfig, "mlp": MLPNoviceConfig, "ensemble": EnsembleNoviceConfig}

@@ -16,6 +16,7 @@ from torchrl_devdagger.config.novice import (
     MLPNoviceConfig,
     novice_config,
 )
+from torchrl_devdagger.config.task import CARTPOLE_ENVS, TASK_EXPERTS, TaskConfig
 from torchrl_devdagger.config.run import (
     CollectorConfig,
     DatasetConfig,
@@ -36,6 +37,7 @@ MAX_GP_BUFFER_BYTES = 32 << 30  # the GP's observation buffer (capacity x frame 
 MAX_ENCODER_FEATURES = 1 << 20  # flattened conv features: channels * (frame_size / 2**blocks)**2
 
 _GROUPS = {
+    "task": TaskConfig.from_dict,
     "protocol": ProtocolConfig.from_dict,
     "env": EnvConfig.from_dict,
     "expert": ExpertConfig.from_dict,
@@ -66,10 +68,10 @@ def check_encoder_frames(encoder: EncoderConfig, env: EnvConfig) -> None:
 
 def check_gp_buffers(gp: GPNoviceConfig, env: EnvConfig) -> None:
     """Refuses a visual GP novice whose frame buffers (allocated in full) would exceed 32 GiB."""
-    size = gp.capacity * math.prod(env.obs_shape) * 4
+    size = gp.capacity * math.prod(env.pixel_shape) * 4
     if size > MAX_GP_BUFFER_BYTES:
         raise ValueError(
-            f"novice.capacity={gp.capacity} frame stacks of shape {env.obs_shape} (env.frames={env.frames}, "
+            f"novice.capacity={gp.capacity} frame stacks of shape {env.pixel_shape} (env.frames={env.frames}, "
             f"env.frame_size={env.frame_size}) need {size / 2**30:.1f} GiB of GP buffers, more than "
             f"{MAX_GP_BUFFER_BYTES / 2**30:.0f} GiB (allocated in full at construction): lower novice.pixels.capacity, "
             "env.frame_size or env.frames."
@@ -123,7 +125,7 @@ class RecipeConfig(ConfigBase):
         threads: torch intra-op threads of the run, set once at its start (``null``: torch's default).
         progress: show a progress bar.
         resume: a run folder to continue after a kill (``null``: a new run).
-        protocol, env, expert, collector, dataset, evaluation, diagnostics, logger, novice, gate, encoder:
+        task, protocol, env, expert, collector, dataset, evaluation, diagnostics, logger, novice, gate, encoder:
             the groups (``encoder`` is used by visual runs only).
     """
 
@@ -134,6 +136,7 @@ class RecipeConfig(ConfigBase):
     threads: Optional[int] = 1
     progress: bool = True
     resume: Optional[str] = None
+    task: TaskConfig = dataclasses.field(default_factory=TaskConfig)
     protocol: ProtocolConfig = dataclasses.field(default_factory=lambda: dataclasses.replace(PROTOCOLS["standard"]))
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     expert: ExpertConfig = dataclasses.field(default_factory=ExpertConfig)
@@ -171,6 +174,7 @@ class RecipeConfig(ConfigBase):
             value = getattr(self, group)
             if not isinstance(value, ConfigBase):
                 setattr(self, group, build(value))  # None: the group's defaults
+        self._check_task()
         self._check_budget()
         self._check_novice()
 
@@ -216,7 +220,58 @@ class RecipeConfig(ConfigBase):
             return None
         return self.novice.for_pixels() if self.env.from_pixels else self.novice
 
+    @property
+    def input_key(self) -> str:
+        """The entry the novice reads: ``"pixels"`` for a visual run, else the task's ``in_keys[0]``."""
+        return "pixels" if self.env.from_pixels else self.task.in_keys[0]
+
+    @property
+    def expert_name(self) -> Any:
+        """The expert the run queries: ``expert.name`` if set, else the task's (a name, or a ``_target_`` mapping)."""
+        return self.expert.name if self.expert.name is not None else self.task.expert
+
+    @property
+    def features(self) -> Any:
+        """The state novice's feature step: ``novice.features`` if set, else the task's."""
+        named = getattr(self.novice, "features", None)
+        return named if named is not None else self.task.features
+
+    @property
+    def mirror(self) -> bool:
+        """Whether the novice adds mirrored labels: ``novice.mirror`` if set, else where the task has a symmetry."""
+        value = getattr(self.novice, "mirror", None)
+        return bool(self.task.symmetry is not None if value is None else value)
+
     # ------------------------------------------------------------------ cross-group rules
+    def _check_task(self) -> None:
+        task, env_id = self.task, self.task.env.get("id")
+        if self.expert.name is not None and env_id is not None:
+            envs = TASK_EXPERTS[self.expert.name]
+            if not (env_id in CARTPOLE_ENVS if envs is None else env_id in envs):
+                raise ValueError(
+                    f"expert.name={self.expert.name!r} is not allowed with task={task.name!r} (task.env.id={env_id!r}): "
+                    f"that expert is written for {'cart-pole' if envs is None else ' or '.join(envs)}. Leave expert.name "
+                    "null for the task's own expert."
+                )
+        named = getattr(self.novice, "features", None)
+        if named is not None and not task.is_cartpole:
+            raise ValueError(
+                f"novice.features={named!r} is not allowed with task={task.name!r}: the named feature steps index "
+                "cart-pole's state. Leave novice.features null (the task's task.features), or set task.features."
+            )
+        if getattr(self.novice, "mirror", None) and task.symmetry is None:
+            raise ValueError(
+                f"novice.mirror=true is not allowed with task={task.name!r}: the task declares no symmetry "
+                "(task.symmetry=null), so mirrored labels would be wrong ones. Set novice.mirror=false (or null)."
+            )
+        if self.env.from_pixels and self.env.renderer == "fast" and not task.is_cartpole:
+            raise ValueError(
+                f"env.renderer='fast' is not allowed with task={task.name!r}: it draws cart-pole from its state. "
+                "Use env.renderer=gymnasium."
+            )
+        if self.env.crop is not None and not task.is_cartpole:
+            raise ValueError(f"env.crop={self.env.crop!r} is not allowed with task={task.name!r}: crops are cart-pole's.")
+
     def _check_budget(self) -> None:
         total, envs = self.total_frames, self.collector.all_envs
         if total % envs:

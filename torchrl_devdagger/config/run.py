@@ -147,15 +147,20 @@ class EvaluationConfig(ConfigBase):
 
     Attributes:
         baselines: also evaluate the expert and a random policy on the same evaluation seeds.
-        curve_points: learning curve: evaluate the novice at these fractions of the collection budget.
+        curve_points: learning curve: evaluate the novice at these fractions of the collection budget
+            (besides the final evaluation); ``[]``: none.
         curve_episodes: episodes per curve point (the first of the run's evaluation seeds).
+        figures: write ``curves.png`` (the task metric against expert labels: the curve points, the final
+            evaluation, the expert's and random policy's levels) and ``queries.png`` (labels and the gate's
+            score against collection steps).
     """
 
     _group: ClassVar[str] = "evaluation"
 
     baselines: bool = True
-    curve_points: List[float] = dataclasses.field(default_factory=list)
+    curve_points: List[float] = dataclasses.field(default_factory=lambda: [0.25, 0.5])
     curve_episodes: int = 5
+    figures: bool = True
 
     def validate(self) -> None:
         if not isinstance(self.baselines, bool):
@@ -168,6 +173,7 @@ class EvaluationConfig(ConfigBase):
                 raise ValueError(f"evaluation.curve_points: {p!r} is not a fraction in (0, 1] of the collection budget.")
         self.curve_points = [float(p) for p in points]
         self.curve_episodes = check_int(self.label("curve_episodes"), self.curve_episodes, minimum=1)
+        self.figures = check_bool(self.label("figures"), self.figures)
 
 
 @dataclasses.dataclass

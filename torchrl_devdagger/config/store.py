@@ -2,8 +2,8 @@
 
 After :func:`register_configs`, ``recipes/conf`` composes against these nodes: ``recipe_schema``
 (the whole run), one schema per option of the ``novice``, ``gate``, ``encoder`` and ``logger``
-groups (``<option>_schema``, e.g. ``gp_schema``), and the ``protocol`` presets themselves
-(``protocol=paper``, ``protocol=standard``). A misspelt field or a value of the wrong type is
+groups (``<option>_schema``, e.g. ``gp_schema``), ``task_schema``, and the ``protocol`` presets themselves
+(``protocol=paper``, ``protocol=standard``, one per shipped task). A misspelt field or a value of the wrong type is
 refused when hydra composes the config, before any work.
 
 Examples:
@@ -26,12 +26,14 @@ from torchrl_devdagger.config.gate import (
 from torchrl_devdagger.config.novice import EncoderConfig, EnsembleNoviceConfig, GPNoviceConfig, MLPNoviceConfig
 from torchrl_devdagger.config.recipe import RecipeConfig
 from torchrl_devdagger.config.run import LoggerConfig
+from torchrl_devdagger.config.task import TaskConfig
 
 __all__ = ["register_configs", "SCHEMAS"]
 
 #: ``(group, name) -> dataclass`` of every schema registered (group ``None``: the primary config).
 SCHEMAS = {
     (None, "recipe_schema"): RecipeConfig,
+    ("task", "task_schema"): TaskConfig,
     ("novice", "gp_schema"): GPNoviceConfig,
     ("novice", "mlp_schema"): MLPNoviceConfig,
     ("novice", "ensemble_schema"): EnsembleNoviceConfig,

@@ -133,9 +133,20 @@ class UncertaintyGate(Gate):
     The prior stds are read from the data (``"prior_std"`` = sqrt(outputscale + noise) and
     ``"latent_prior_std"`` = sqrt(outputscale), written by
     :class:`~torchrl_devdagger.modules.GPPolicy` beside its outputs), so the threshold is
-    recomputed after every refit and travels with the novice to any worker. With several action
-    dims, any dim over its threshold queries. A step whose std entry is missing (no novice ran)
-    queries.
+    recomputed after every refit and travels with the novice to any worker. A step whose std entry
+    is missing (no novice ran) queries.
+
+    Several outputs (a continuous action of ``m`` dims, or K outputs with ``action_mapping="argmax"``):
+    the std and the prior std are ``[*batch, m]``, one per output (a novice must write them so,
+    with a trailing output dim even for ``m = 1``; a std without it is refused), and output ``j``
+    has its own threshold ``alpha * prior_std_j``. An env queries iff ANY output's std exceeds its
+    own threshold: every output decides the action (all dims of a continuous action; with
+    argmax, every output takes part in the argmax), so one uncertain output is enough. The
+    threshold *reported* per env (:attr:`GateDecision.threshold`, ``"query_threshold"``) is the
+    LARGEST of the outputs' thresholds, ``alpha * max_j prior_std_j`` (with one output: its
+    threshold), the same reduction over outputs as :class:`QuantileGate` and :class:`FleetGate`
+    apply to the std; so a largest std above the reported threshold always queries. A
+    :class:`FleetGate` ranks the envs by :meth:`ratio`, ``max_j std_j / threshold_j``.
 
     Args:
         alpha (float): threshold multiplier, > 0 (the paper's is 0.7).
@@ -171,10 +182,36 @@ class UncertaintyGate(Gate):
         if std is None or prior is None:
             query = self._constant(tensordict, True)
             return GateDecision(query, query, self._no_threshold(tensordict))
+        if std.shape[:-1] != tensordict.batch_size:
+            raise ValueError(_per_output_error(self.std_key, std, tensordict))
         threshold = self.alpha * prior
-        query = (std > threshold).any(-1)
-        # Reported per env: the threshold of the first action dim.
-        return GateDecision(query, query, threshold[..., 0])
+        query = (std > threshold).any(-1)  # each output against its own threshold
+        # Reported per env: the largest of the outputs' thresholds (the only one with one output).
+        return GateDecision(query, query, threshold[..., 0] if threshold.shape[-1] == 1 else threshold.amax(-1))
+
+    def ratio(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        """``max_j std_j / (alpha * prior_std_j)`` per env (float64 ``[*batch]``), how far the most uncertain
+        output is over its own threshold (> 1: the env queries); ``inf`` where an output's ratio is
+        undefined (a non-finite std or a threshold that is not finite and > 0). ``None`` when the std or
+        the prior std is missing."""
+        std = tensordict.get(self.std_key, None)
+        prior = tensordict.get(self.prior_key, None)
+        if std is None or prior is None:
+            return None
+        std = std.to(torch.float64)
+        threshold = (self.alpha * prior.to(torch.float64)).expand_as(std)
+        usable = torch.isfinite(threshold) & (threshold > 0) & torch.isfinite(std)
+        ratio = torch.where(usable, std / torch.where(usable, threshold, 1.0), math.inf)
+        return ratio.amax(-1)
+
+
+def _per_output_error(key: NestedKey, std: torch.Tensor, tensordict: TensorDictBase) -> str:
+    batch = tuple(tensordict.batch_size)
+    return (
+        f"UncertaintyGate: the std entry {key!r} has shape {tuple(std.shape)} for a step of batch size {batch}; "
+        f"it must be [*batch, m] = [{', '.join(map(str, batch + ('m',)))}], one std per output (m = 1 for one "
+        "output): write it with a trailing output dim."
+    )
 
 
 class WarmupGate(Gate):
@@ -385,7 +422,10 @@ class FleetGate(Gate):
     first, as Fleet-DAgger (Hoque et al., 2022) allocates its humans to the robots of highest
     priority. The other flagged envs neither query nor execute the expert: they act as the
     novice, and are reported as ``denied``. With ``budget`` or fewer flagged envs the decision
-    is the wrapped gate's, unchanged.
+    is the wrapped gate's, unchanged. With several outputs, a gate with per-output thresholds
+    (:class:`UncertaintyGate`, see its :meth:`~UncertaintyGate.ratio`) ranks by the largest
+    per-output ratio ``max_j std_j / threshold_j``; for the others the ratio is the largest std
+    over the reported threshold.
 
     An env whose ratio is undefined (no threshold in force, e.g. a :class:`QuantileGate` still
     filling its history, or a missing or non-finite std) ranks first, as its rule queries
@@ -452,9 +492,14 @@ class FleetGate(Gate):
         else:
             values = std.reshape(n, -1).amax(-1).to(torch.float64)
             values = torch.where(torch.isfinite(values), values, math.inf)
-        threshold = decision.threshold.reshape(n).to(torch.float64)
-        usable = torch.isfinite(threshold) & (threshold > 0) & torch.isfinite(values)
-        ratio = torch.where(usable, values / torch.where(usable, threshold, 1.0), math.inf)
+        ratio_of = getattr(self.gate, "ratio", None)
+        ratio = ratio_of(tensordict) if callable(ratio_of) else None
+        if ratio is not None:  # per output, each against its own threshold
+            ratio = ratio.reshape(n).to(device)
+        else:
+            threshold = decision.threshold.reshape(n).to(torch.float64)
+            usable = torch.isfinite(threshold) & (threshold > 0) & torch.isfinite(values)
+            ratio = torch.where(usable, values / torch.where(usable, threshold, 1.0), math.inf)
         order = torch.arange(n, device=device)
         for key in (values, ratio, flagged.to(torch.float64)):  # least significant key first; stable
             order = order[torch.sort(key[order], descending=True, stable=True).indices]

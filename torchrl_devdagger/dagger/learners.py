@@ -14,6 +14,7 @@ from torchrl.modules import MLP
 from torchrl.objectives import BCLoss
 
 from torchrl_devdagger._validation import check_choice, check_int, check_positive
+from torchrl_devdagger.config.gp import ACTION_MAPPINGS, check_action_mapping
 from torchrl_devdagger.config.novice import TRAIN_FEATURE_SCHEDULES
 from torchrl_devdagger.config.recipe import required_gp_capacity
 from torchrl_devdagger.modules.ensemble import MLPEnsemble
@@ -94,7 +95,11 @@ class GPLearner(NoviceLearner):
     pushing a mirrored cart-pole is the mirrored push). For states the mirror is ``-x``
     (:func:`negate`); for rendered frames it is a left-right flip (:func:`flip_width`). It costs
     no expert query; the dataset and the label counts hold the expert's labels only, and the GP
-    holds twice as many points.
+    holds twice as many points. It is refused for a GP with ``action_mapping="argmax"`` (the
+    negative of a one-hot label is no label).
+
+    Labels are what the GP regresses: ``[n, action_dim]`` commands, or one-hot floats ``[n, K]``
+    for ``action_mapping="argmax"`` (e.g. from ``ExpertQueryTransform(..., label_shape=(K,))``).
 
     A visual novice (a GP whose ``feature`` is a CNN encoder) also trains its encoder: the
     deep-kernel fit ``fit_deep_kernel(gp, **feature_fit_options)``. It is the expensive
@@ -138,6 +143,7 @@ class GPLearner(NoviceLearner):
         self.module = gp
         self.condition_online = bool(condition_online)
         self.mirror = bool(mirror)
+        _check_mirror("GPLearner", self.mirror, getattr(gp, "action_mapping", None))
         self.mirror_inputs = mirror_inputs or negate
         self.train_feature = check_choice("GPLearner(train_feature)", train_feature, TRAIN_FEATURE_SCHEDULES)
         self.feature_growth = float(feature_growth)
@@ -251,19 +257,62 @@ class GPLearner(NoviceLearner):
 
 
 class ActionFromLoc(TensorDictModuleBase):
-    """Maps a continuous command ``"loc"`` to the env action: ``1`` where > 0 (discrete) or ``loc`` itself."""
+    """Maps the novice's mean ``"loc"`` ``[*batch, action_dim]`` to the env action.
 
-    def __init__(self, action_mapping: str = "discrete", loc_key: NestedKey = "loc", action_key: NestedKey = "action"):
+    ``action_mapping`` (as :class:`~torchrl_devdagger.config.GPConfig`'s):
+
+    - ``"discrete"``: ``loc > 0``, int64 ``[*batch]`` (one output, two actions);
+    - ``"argmax"``: ``loc.argmax(-1)``, int64 ``[*batch]`` (K >= 2 outputs, K actions);
+    - ``"identity"``: ``loc`` itself, float ``[*batch, action_dim]`` (a continuous action).
+
+    Args:
+        action_mapping (str): one of the above. Defaults to ``"discrete"``.
+        loc_key, action_key (NestedKey): the entries read and written.
+        action_dim (int, optional): the number of outputs, to check the mapping against (see
+            :func:`~torchrl_devdagger.config.gp.check_action_mapping`); ``None``: not checked.
+    """
+
+    def __init__(self, action_mapping: str = "discrete", loc_key: NestedKey = "loc", action_key: NestedKey = "action",
+                 action_dim: int | None = None):
         super().__init__()
-        self.action_mapping = check_choice("action_mapping", action_mapping, ("discrete", "identity"))
+        if action_dim is None:
+            self.action_mapping = check_choice("action_mapping", action_mapping, ACTION_MAPPINGS)
+        else:
+            self.action_mapping = check_action_mapping("ActionFromLoc", action_mapping, action_dim)
         self.loc_key, self.action_key = loc_key, action_key
         self.in_keys, self.out_keys = [loc_key], [action_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         loc = tensordict.get(self.loc_key)
-        action = (loc > 0).long().squeeze(-1) if self.action_mapping == "discrete" else loc
+        mapping = self.action_mapping
+        if mapping == "discrete":
+            action = (loc > 0).long().squeeze(-1)
+        elif mapping == "argmax":
+            action = loc.argmax(-1)
+        else:
+            action = loc
         tensordict.set(self.action_key, action)
         return tensordict
+
+
+def _label_matrix(owner: str, labels: torch.Tensor, n: int, action_dim: int) -> torch.Tensor:
+    """``labels`` as float32 ``[n, action_dim]`` (``[n]`` accepted for one output)."""
+    if labels.numel() != n * action_dim or (labels.ndim >= 1 and labels.shape[0] != n):
+        raise ValueError(
+            f"{owner}.refit: got labels of shape {tuple(labels.shape)} for {n} inputs, expected [{n}, {action_dim}] "
+            f"(action_dim={action_dim}; one-hot [n, K] labels for action_mapping='argmax': check the "
+            "ExpertQueryTransform's label_shape)."
+        )
+    return labels.to(torch.float32).reshape(n, action_dim)
+
+
+def _check_mirror(owner: str, mirror: bool, action_mapping: str | None) -> None:
+    if mirror and action_mapping == "argmax":
+        raise ValueError(
+            f"{owner}(mirror=True) with action_mapping='argmax' is not allowed: the mirror image of a label is "
+            "its negative (an odd expert), and the negative of a one-hot label is no label. Set mirror=False "
+            "(novice.mirror=false)."
+        )
 
 
 class _Rescale(nn.Module):
@@ -292,13 +341,17 @@ class MLPLearner(NoviceLearner):
     What most users would try first; reported beside the GP. Each refit trains ``epochs`` full-batch
     Adam steps from the current weights on the whole dataset.
 
+    With ``action_mapping="argmax"`` the MLP has K outputs regressing the expert's one-hot label
+    (labels float ``[n, K]``) and acts with their argmax; with ``"identity"`` and ``action_dim=m``
+    it acts with its ``m``-d output (labels ``[n, m]``).
+
     Args:
         input_dim (int): input size of the MLP (the feature step's output size if there is one).
-        action_dim (int): command size.
+        action_dim (int): command size (1 for ``"discrete"``, K >= 2 for ``"argmax"``).
         feature (nn.Module, optional): fixed feature step before the MLP (e.g. ``FeatureScaling``).
         num_cells (sequence of int): hidden sizes.
         epochs (int), lr (float): optimisation of each refit.
-        action_mapping (str): ``"discrete"`` or ``"identity"``.
+        action_mapping (str): ``"discrete"``, ``"argmax"`` or ``"identity"`` (see :class:`ActionFromLoc`).
         in_key (NestedKey): observation entry.
     """
 
@@ -316,6 +369,8 @@ class MLPLearner(NoviceLearner):
     ):
         self.epochs = check_int("novice.epochs", epochs, minimum=1)
         self.lr = check_positive("novice.lr", lr)
+        self.action_dim = check_int("MLPLearner(action_dim)", action_dim, minimum=1)
+        self.action_mapping = check_action_mapping("MLPLearner", action_mapping, action_dim)
         net = MLP(in_features=input_dim, out_features=action_dim, num_cells=list(num_cells), activation_class=nn.Tanh)
         self.network = nn.Sequential(feature, net) if feature is not None else net
         self.rescale = _Rescale(action_dim)
@@ -325,7 +380,7 @@ class MLPLearner(NoviceLearner):
         # policy rescales its output to command units.
         actor = TensorDictModule(self.network, in_keys=[in_key], out_keys=["loc"])
         self.policy = TensorDictSequential(
-            TensorDictModule(self.module, in_keys=[in_key], out_keys=["loc"]), ActionFromLoc(action_mapping)
+            TensorDictModule(self.module, in_keys=[in_key], out_keys=["loc"]), ActionFromLoc(self.action_mapping)
         )
         self.loss = BCLoss(actor, loss_function="mse")
         self.loss.set_keys(action="loc")
@@ -333,7 +388,7 @@ class MLPLearner(NoviceLearner):
 
     def refit(self, inputs: torch.Tensor, labels: torch.Tensor, rows=None) -> dict[str, Any]:
         start = time.perf_counter()
-        labels = labels.to(torch.float32)
+        labels = _label_matrix("MLPLearner", labels, inputs.shape[0], self.action_dim)
         self.rescale.fit(labels)
         batch = TensorDict({self.in_key: inputs, "loc": self.rescale.standardize(labels)}, batch_size=[inputs.shape[0]])
         for _ in range(self.epochs):
@@ -384,11 +439,17 @@ class EnsembleLearner(NoviceLearner):
 
     ``mirror=True`` also trains each member on the mirror image ``(mirror_inputs(x), -u)`` of each
     row of its resample, as :class:`GPLearner`'s option does (the expert is odd in the state): no
-    expert query, and the dataset holds the expert's labels only.
+    expert query, and the dataset holds the expert's labels only (refused with ``"argmax"``).
+
+    Several outputs: with ``action_mapping="argmax"`` the members have K outputs regressing the
+    expert's one-hot label (labels float ``[n, K]``) and the novice acts with the argmax of their
+    mean; with ``"identity"`` and ``action_dim=m`` it acts with the ``m``-d mean. ``"scale"`` is
+    then the members' spread per output, ``[*batch, K or m]``; a gate reduces it over the outputs
+    (:class:`~torchrl_devdagger.dagger.QuantileGate`: its largest value).
 
     Args:
         input_dim (int): input size of the members (the feature step's output size if there is one).
-        action_dim (int): command size.
+        action_dim (int): command size (1 for ``"discrete"``, K >= 2 for ``"argmax"``).
         feature (nn.Module, optional): fixed feature step before the members (e.g. ``FeatureScaling``).
         members (int): number of MLPs, >= 2.
         num_cells (sequence of int): hidden sizes of each member.
@@ -396,7 +457,7 @@ class EnsembleLearner(NoviceLearner):
         mirror (bool): also train on the mirror image of each label.
         mirror_inputs (callable, optional): the mirror of the inputs (default :func:`negate`).
         seed (int): seed of the generator of the initial weights and the bootstrap resamples.
-        action_mapping (str): ``"discrete"`` or ``"identity"``.
+        action_mapping (str): ``"discrete"``, ``"argmax"`` or ``"identity"`` (see :class:`ActionFromLoc`).
         in_key (NestedKey): observation entry.
 
     Examples:
@@ -430,6 +491,9 @@ class EnsembleLearner(NoviceLearner):
         self.lr = check_positive("novice.lr", lr)
         self.seed = check_int("seed", seed, minimum=0)
         self.mirror = bool(mirror)
+        self.action_dim = check_int("EnsembleLearner(action_dim)", action_dim, minimum=1)
+        self.action_mapping = check_action_mapping("EnsembleLearner", action_mapping, action_dim)
+        _check_mirror("EnsembleLearner", self.mirror, self.action_mapping)
         self.mirror_inputs = mirror_inputs or negate
         self.generator = torch.Generator().manual_seed(self.seed)
         self.ensemble = MLPEnsemble(input_dim, action_dim, members, num_cells, feature, generator=self.generator)
@@ -438,7 +502,7 @@ class EnsembleLearner(NoviceLearner):
         self.in_key = in_key
         self.policy = TensorDictSequential(
             TensorDictModule(self.module, in_keys=[in_key], out_keys=["loc", "scale", "latent_scale"]),
-            ActionFromLoc(action_mapping),
+            ActionFromLoc(self.action_mapping),
         )
         self.optimizer = torch.optim.Adam(self.ensemble.parameters(), lr=self.lr)
 
@@ -449,7 +513,7 @@ class EnsembleLearner(NoviceLearner):
     def refit(self, inputs: torch.Tensor, labels: torch.Tensor, rows=None) -> dict[str, Any]:
         start = time.perf_counter()
         n = inputs.shape[0]
-        labels = labels.to(torch.float32).reshape(n, -1)
+        labels = _label_matrix("EnsembleLearner", labels, n, self.action_dim)
         # One bootstrap resample of the dataset per member: [members, n].
         index = torch.randint(n, (self.members, n), generator=self.generator).to(inputs.device)
         x, y = inputs[index], labels[index]

@@ -11,7 +11,7 @@ from torchrl.envs import Compose, StepCounter, TransformedEnv
 from torchrl.envs import GymEnv as _TorchRLGymEnv
 
 from torchrl_devdagger._validation import check_choice, check_int, check_probability
-from torchrl_devdagger.config.env import ENV_NAMES, RENDERERS  # the names the env group takes
+from torchrl_devdagger.config.env import RENDERERS  # the renderers the env group takes
 from torchrl_devdagger.envs.continuous_cartpole import CONTINUOUS_CARTPOLE_ID, register
 from torchrl_devdagger.envs.fast_render import RenderFrames, check_crop
 from torchrl_devdagger.envs.finite import NONFINITE_MODES, NonFiniteGuard
@@ -19,6 +19,15 @@ from torchrl_devdagger.envs.pixels import CART_CROP, CatFrames, ResizeFrames
 from torchrl_devdagger.envs.random_action import RandomActionTransform
 
 __all__ = ["make_cartpole_env", "make_env", "ENV_NAMES", "RENDERERS"]
+
+#: The cart-pole env names :func:`make_env` takes, and whether each is the continuous-force one.
+ENV_NAMES = {
+    "CartPole-v1": False,
+    "cartpole": False,
+    "torchrl_devdagger/ContinuousCartPole-v1": True,
+    "ContinuousCartPole-v1": True,
+    "continuous_cartpole": True,
+}
 
 # Gymnasium renders through pygame; with no screen it must not try to open one.
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")

@@ -1,4 +1,4 @@
-"""A learning curve: the novice's balanced duration against the expert labels it has used so far."""
+"""A learning curve: the novice's balanced duration, return and success rate against the expert labels used so far."""
 from __future__ import annotations
 
 import math
@@ -6,6 +6,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
+from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
 from torchrl_devdagger._validation import check_int
@@ -39,8 +40,9 @@ class LearningCurve:
     """A :class:`~torchrl_devdagger.dagger.DAggerTrainer` callback that evaluates the novice during training.
 
     At the first batch end at or past each of ``at_frames`` it evaluates ``trainer.learner.policy``
-    on ``make_env(seed)`` for each of ``seeds`` and appends ``{"frames", "expert_labels",
-    "mean_balanced_duration", "ci95", "episodes"}`` to ``trainer.result.curve`` (so it is
+    on ``make_env(seed)`` for each of ``seeds`` and appends ``{"frames_due", "frames",
+    "expert_labels", "mean_balanced_duration", "ci95", "mean_return", "return_ci95", "episodes"}``
+    (and ``"success_rate"`` with a ``success`` criterion) to ``trainer.result.curve`` (so it is
     checkpointed, and a resumed run does not evaluate a point twice). The evaluation runs under
     ``torch.random.fork_rng()``: the training run is the same with or without the curve.
 
@@ -49,16 +51,26 @@ class LearningCurve:
         seeds (sequence of int): evaluation seeds (one episode each).
         max_steps (int): the episode cap.
         at_frames (sequence of int): collection steps of the points (see :func:`curve_frames`).
+        success (callable, optional): ``success(episode) -> bool`` (see
+            :mod:`~torchrl_devdagger.evaluation.metrics`); each point then has ``"success_rate"``.
 
     Examples:
         >>> curve = LearningCurve(make_env, seeds=[10, 11, 12], max_steps=100, at_frames=[100, 300])
         >>> trainer = DAggerTrainer(env, learner, dataset, total_frames=1000, callbacks=[curve])  # doctest: +SKIP
         >>> trainer.train().curve  # doctest: +SKIP
-        [{'frames': 100, 'expert_labels': 20, 'mean_balanced_duration': 97.3, ...}, ...]
+        [{'frames_due': 100, 'frames': 100, 'expert_labels': 20, 'mean_balanced_duration': 97.3, 'ci95': 2.1, 'mean_return': 97.3, ...}, ...]
     """
 
-    def __init__(self, make_env: Callable[[int], EnvBase], seeds: Sequence[int], max_steps: int, at_frames: Sequence[int]):
+    def __init__(
+        self,
+        make_env: Callable[[int], EnvBase],
+        seeds: Sequence[int],
+        max_steps: int,
+        at_frames: Sequence[int],
+        success: Callable[[TensorDictBase], bool] | None = None,
+    ):
         self.make_env = make_env
+        self.success = success
         self.seeds = [int(s) for s in seeds]
         if not self.seeds:
             raise ValueError("evaluation.curve_episodes must be >= 1 when evaluation.curve_points is set.")
@@ -72,13 +84,18 @@ class LearningCurve:
         if not due:
             return
         with torch.random.fork_rng():
-            stats = evaluate_policy(trainer.learner.policy, self.make_env, self.seeds, self.max_steps)
+            stats = evaluate_policy(trainer.learner.policy, self.make_env, self.seeds, self.max_steps, success=self.success)
         for frames_due in due:  # one evaluation covers every point passed since the last batch
-            result.curve.append({
+            point = {
                 "frames_due": frames_due,
                 "frames": result.frames,
                 "expert_labels": result.expert_labels,
                 "mean_balanced_duration": stats.mean_balanced_duration,
                 "ci95": stats.ci95,
+                "mean_return": stats.mean_return,
+                "return_ci95": stats.return_ci95,
                 "episodes": len(stats.episode_lengths),
-            })
+            }
+            if stats.success_rate is not None:
+                point["success_rate"] = stats.success_rate
+            result.curve.append(point)

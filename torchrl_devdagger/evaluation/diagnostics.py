@@ -7,46 +7,63 @@ from typing import Any
 import torch
 
 from torchrl_devdagger.config import RecipeConfig
-from torchrl_devdagger.envs import make_cartpole_env
+from torchrl_devdagger.config.novice import FEATURES
 from torchrl_devdagger.evaluation.calibration import calibration_report, format_calibration
 from torchrl_devdagger.evaluation.heldout import collect_heldout_states
 from torchrl_devdagger.evaluation.plots import plot_calibration, plot_latent_space, plot_uncertainty_map
-from torchrl_devdagger.factories import CALIBRATION_SEED_OFFSET, eval_seeds, make_expert
+from torchrl_devdagger.factories import CALIBRATION_SEED_OFFSET, eval_seeds, make_expert, make_task_env, probe
 
 __all__ = ["run_diagnostics"]
 
 
-def run_diagnostics(cfg: RecipeConfig, learner, dataset, run_dir: str | Path) -> dict[str, Any]:
+def run_diagnostics(cfg: RecipeConfig, learner, dataset, run_dir: str | Path, interface=None) -> dict[str, Any]:
     """Calibration of the novice's std on held-out states (printed, and returned for ``results.json``).
 
     The held-out states are ``diagnostics.episodes`` expert episodes in which a uniformly random action
     replaces the expert's with probability ``diagnostics.random_action_prob`` (seeds disjoint from
-    training and evaluation), labelled by a PID that sees every step. Rank figures (Spearman, AUROC)
-    are for the std the gate reads, coverage for the predictive std. With ``diagnostics.figures`` the
-    run folder also gets ``calibration.png`` and ``latent_space.png`` (visual) or ``uncertainty_map.png`` (state).
+    training and evaluation), labelled by the task's expert, which sees every step. Rank figures
+    (Spearman, AUROC) are for the std the gate reads, coverage for the predictive std. With
+    ``diagnostics.figures`` the run folder also gets ``calibration.png`` and, on cart-pole,
+    ``latent_space.png`` (visual) or ``uncertainty_map.png`` (state: theta against theta_dot).
+    ``interface`` (default :func:`~torchrl_devdagger.factories.probe`) says where the expert writes its label;
+    an expert that writes only a discrete ``"action"`` has no label to compare with, and is skipped.
     """
     diag = cfg.diagnostics
     if diag.episodes <= 0:
         return {}
+    interface = probe(cfg.task, cfg.env) if interface is None else interface
+    if interface.expert_key != "expert_action" and interface.num_actions is not None:
+        print("calibration: skipped (the expert writes a discrete 'action' only, no label to measure errors against)")
+        return {}
     run_dir = Path(run_dir)
-    options = cfg.env.env_kwargs()
-    input_key = cfg.env.input_key
+    input_key = cfg.input_key
+    state_key = "observation" if input_key == "pixels" else input_key
     heldout = collect_heldout_states(
-        lambda s: make_cartpole_env(max_steps=cfg.protocol.max_steps, seed=s, **options),
+        lambda s: make_task_env(cfg.task, cfg.env, max_steps=cfg.protocol.max_steps, seed=s),
         eval_seeds(cfg.seed, diag.episodes, offset=CALIBRATION_SEED_OFFSET),
         cfg.protocol.max_steps,
-        expert=make_expert(cfg.expert, continuous=cfg.env.continuous),
+        expert=_labelling(make_expert(cfg.expert, cfg.task), interface.expert_key),
         behaviour_random_prob=diag.random_action_prob,
+        observation_key=state_key,
     )
     gp = learner.module
-    train_states = dataset[:].get("observation") if len(dataset) else None
+    train_states = dataset[:].get(state_key) if len(dataset) else None
     train_labels = dataset[:].get("label") if len(dataset) else None
     if train_states is not None and getattr(learner, "mirror", False):  # the GP holds the mirrored states too
         train_states, train_labels = torch.cat([train_states, -train_states]), torch.cat([train_labels, -train_labels])
     gate_std = "latent_scale" if getattr(cfg.gate, "std", None) == "latent" else "scale"
-    report = calibration_report(gp, heldout, train_states=train_states, input_key=input_key, std=gate_std)
+    # "far" and "near" by the distance in the task's feature units (cart-pole: theta*100, theta_dot*10)
+    features = cfg.features
+    if features is None:
+        dims = heldout.get(state_key).shape[-1]
+        distance_in = {"state_features": list(range(dims)), "state_scales": [1.0] * dims}
+    else:
+        indices, scales = FEATURES[features] if isinstance(features, str) else (features["indices"], features["scales"])
+        distance_in = {"state_features": list(indices), "state_scales": list(scales)}
+    options = dict(train_states=train_states, input_key=input_key, state_key=state_key, **distance_in)
+    report = calibration_report(gp, heldout, std=gate_std, **options)
     if gate_std != "scale":  # the latent std leaves the noise out: it cannot cover the labels
-        predictive = calibration_report(gp, heldout, train_states=train_states, input_key=input_key, std="scale")
+        predictive = calibration_report(gp, heldout, std="scale", **options)
         report.update({k: predictive[k] for k in ("coverage_1sigma", "coverage_2sigma", "mean_std")})
         report["coverage_std"] = "scale"
     print("calibration:", format_calibration(report))
@@ -55,7 +72,9 @@ def run_diagnostics(cfg: RecipeConfig, learner, dataset, run_dir: str | Path) ->
             loc, scale, _ = gp.predict(heldout.get(input_key))
         error = (loc - heldout.get("expert_action")).abs()
         plot_calibration(scale.reshape(-1), error.reshape(-1), run_dir / "calibration.png")
-        if input_key == "pixels":
+        if not cfg.task.is_cartpole:
+            pass  # the other figures read cart-pole's theta and theta_dot
+        elif input_key == "pixels":
             plot_latent_space(gp.transform_inputs(heldout.get("pixels")), heldout.get("observation"), run_dir / "latent_space.png")
         elif train_states is not None:
             held = heldout.get("observation").to(torch.float64)
@@ -66,3 +85,15 @@ def run_diagnostics(cfg: RecipeConfig, learner, dataset, run_dir: str | Path) ->
                 theta_dot_range=(float(both[:, 3].min()), float(both[:, 3].max())),
             )
     return report
+
+
+def _labelling(expert, key: str):
+    """``expert``, writing its label under ``"expert_action"`` (a continuous ``"action"`` of an actor-style expert)."""
+    if key == "expert_action":
+        return expert
+
+    def label(td):
+        td = expert(td)
+        return td.set("expert_action", td.get(key).to(torch.float32))
+
+    return label

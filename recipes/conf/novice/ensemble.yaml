@@ -6,5 +6,5 @@ defaults:
   - _self_
 
 kind: ensemble
-features: paper
-mirror: true                 # also train on (-x, -u) for each label: the task's odd symmetry, no extra query
+features: null               # the task's feature step (task.features; cart-pole: paper)
+mirror: null                 # also train on (-x, -u) for each label where the task is odd (task.symmetry): no extra query

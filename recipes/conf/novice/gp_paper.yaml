@@ -5,5 +5,6 @@ defaults:
 
 kind: gp
 features: paper
+mirror: false               # the paper's novice: no mirrored labels
 pixels:                      # a visual paper novice: the same GP on the encoder's latents
   capacity: 1000

@@ -4,4 +4,4 @@ defaults:
   - _self_
 
 kind: mlp
-features: paper
+features: null               # the task's feature step (task.features; cart-pole: paper)

@@ -14,7 +14,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 
 from torchrl_devdagger.config.deep_kernel import DeepKernelFit
-from torchrl_devdagger.config.gp import GPConfig
+from torchrl_devdagger.config.gp import GPConfig, check_action_mapping
 from torchrl_devdagger.modules.features import FeatureScaling
 from torchrl_devdagger.modules.gp.cache import PredictionCache
 from torchrl_devdagger.modules.gp.fitting import FitResult, fit_hyperparameters, fit_subset_indices
@@ -52,14 +52,26 @@ class GPPolicy(TensorDictModuleBase):
     any change of the data, hyperparameters or feature weights. A call reads ``in_keys`` (concatenated
     along the last dim) and writes ``loc`` (predictive mean ``[*batch, action_dim]``), ``scale``
     (predictive std of the targets, ``sqrt(var_f + noise)``), ``latent_scale`` (std of f), ``action``
-    (``loc``, or ``loc > 0`` with ``action_mapping="discrete"``) and, unless their keys are None,
-    ``prior_std`` ``= sqrt(outputscale + noise)`` and ``latent_prior_std``: the thresholds an
-    uncertainty gate multiplies, travelling with the data of the step. Without data it predicts the prior.
+    and, unless their keys are None, ``prior_std`` ``= sqrt(outputscale + noise)`` and
+    ``latent_prior_std`` (all but ``action`` ``[*batch, action_dim]``, one value per output): the
+    thresholds an uncertainty gate multiplies, travelling with the data of the step. Without data it
+    predicts the prior.
+
+    ``action`` follows ``action_mapping`` (:class:`~torchrl_devdagger.config.GPConfig`):
+
+    - ``"identity"`` (default): ``loc`` itself, float ``[*batch, action_dim]``: a continuous action of
+      any dimension (e.g. LunarLander's 2-d one; the env clips it to its bounds);
+    - ``"discrete"``: ``loc > 0``, int64 ``[*batch]``: two actions from one output (``action_dim=1``,
+      cart-pole's sign of the expert's command);
+    - ``"argmax"``: ``loc.argmax(-1)``, int64 ``[*batch]`` (TorchRL's categorical encoding): K actions
+      from ``action_dim=K >= 2`` independent GPs, each regressing one entry of the expert's one-hot
+      label (float ``[n, K]``); ties go to the lowest index.
 
     Args:
         input_dim (int): the GP input dimension (the feature dimension; the observation's last
             dimension without ``feature``).
-        action_dim (int): number of outputs. Defaults to 1.
+        action_dim (int): number of outputs (one independent GP each). Defaults to 1. It must be 1
+            with ``action_mapping="discrete"`` and the number of actions K >= 2 with ``"argmax"``.
 
     Keyword Args:
         in_keys (sequence of NestedKey): observation key(s). Defaults to ``("observation",)``.
@@ -114,6 +126,7 @@ class GPPolicy(TensorDictModuleBase):
             raise ValueError(f"GPPolicy(input_dim={input_dim!r}): input_dim must be a positive int (the GP input/feature dimension).")
         if isinstance(action_dim, bool) or not isinstance(action_dim, int) or action_dim < 1:
             raise ValueError(f"GPPolicy(action_dim={action_dim!r}): action_dim must be a positive int (the number of outputs).")
+        check_action_mapping("GPPolicy", opts.action_mapping, action_dim)
         if feature is not None and not isinstance(feature, nn.Module):
             raise TypeError(f"GPPolicy(feature=...) must be an nn.Module or None, got {type(feature).__name__}.")
         if isinstance(feature, FeatureScaling) and feature.out_features != input_dim:
@@ -149,6 +162,7 @@ class GPPolicy(TensorDictModuleBase):
         self._feature_in_float64 = features_are_float64(feature)
         self._trainable_feature = feature is not None and any(p.requires_grad for p in feature.parameters())
         self._discrete = opts.action_mapping == "discrete"
+        self._argmax = opts.action_mapping == "argmax"
         likelihood = make_likelihood(action_dim, noise_lower_bound=opts.noise_lower_bound, initial_noise=opts.initial_noise)
         self.gp = BatchIndependentExactGP(
             input_dim, action_dim, likelihood, mean=opts.mean, lengthscale_prior=opts.lengthscale_prior,
@@ -325,7 +339,11 @@ class GPPolicy(TensorDictModuleBase):
         return loc, scale, latent
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Reads ``in_keys`` and writes ``loc``, ``scale``, ``latent_scale``, ``action`` (and the prior stds)."""
+        """Reads ``in_keys`` and writes ``loc``, ``scale``, ``latent_scale``, ``action`` (and the prior stds).
+
+        ``action`` is ``loc`` (``"identity"``), ``loc > 0`` squeezed to ``[*batch]`` (``"discrete"``) or
+        ``loc.argmax(-1)`` (``"argmax"``), int64 for the last two.
+        """
         in_keys = self.in_keys
         x = tensordict.get(in_keys[0]) if len(in_keys) == 1 else torch.cat([tensordict.get(k) for k in in_keys], -1)
         out_device = x.device
@@ -342,9 +360,10 @@ class GPPolicy(TensorDictModuleBase):
         tensordict.set(self.loc_key, loc)
         tensordict.set(self.scale_key, scale)
         tensordict.set(self.latent_scale_key, latent)
-        if self._discrete:
-            action = (loc > 0).long()
-            tensordict.set(self.action_key, action.squeeze(-1) if self.action_dim == 1 else action)
+        if self._discrete:  # one output (checked at construction): int64 [*batch]
+            tensordict.set(self.action_key, (loc > 0).long().squeeze(-1))
+        elif self._argmax:  # K outputs: the categorical index, int64 [*batch]
+            tensordict.set(self.action_key, loc.argmax(-1))
         else:
             tensordict.set(self.action_key, loc.clone())
         # the thresholds of the posterior the call above used, in the output dtype (views of a cache)

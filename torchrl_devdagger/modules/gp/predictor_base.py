@@ -65,12 +65,16 @@ class PredictorBase:
         return inv_scale, shift
 
     def prior_stds(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(prior_std, latent_prior_std)`` ``[m]`` in the dtype and on the device of ``like`` (cached: do not modify)."""
-        key = (like.dtype, like.device)
+        """``(prior_std, latent_prior_std)`` expanded to ``like``'s shape ``[*batch, m]``, in its dtype and on its
+        device (cached views: do not modify)."""
+        key = (like.shape, like.dtype, like.device)
         cached = self.__dict__.setdefault("_prior_stds", {})
         out = cached.get(key)
         if out is None:
-            out = cached[key] = (self.prior_std.to(like), self.latent_prior_std.to(like))
+            if len(cached) >= 16:  # a few query shapes recur (one step, a batch): keep the cache small
+                cached.clear()
+            prior, latent = self.prior_std.to(like), self.latent_prior_std.to(like)
+            out = cached[key] = (prior.expand(like.shape), latent.expand(like.shape))
         return out
 
     def _residual(self, F: torch.Tensor, Y: torch.Tensor) -> torch.Tensor:
