@@ -223,5 +223,8 @@ def test_devdagger_recipe_with_eight_envs_and_a_budget_of_one(tmp_path):
     assert train["novice_share_per_env"] == pytest.approx([n / 20 for n in train["novice_steps_per_env"]])
     assert sum(train["denied_per_env"]) == train["denied_queries"] >= 7  # step 0: all 8 at the prior, 1 served
     assert len(on_disk["novice"]["episode_lengths"]) == 2  # evaluation stays single-env
-    with pytest.raises(ValueError, match="resume is not supported"):
-        run_recipe(cfg, tmp_path, resume=True)
+    # a fleet's run resumes from its checkpoint (from the next episode starts: not bit-exact), losing no label
+    with pytest.warns(UserWarning, match="not bit-exactly"):
+        resumed = run_recipe(cfg, tmp_path, resume=True)
+    assert resumed["resume_exact"] is False and on_disk["resume_exact"] is True
+    assert resumed["expert_labels"] == on_disk["expert_labels"] and resumed["train"]["frames"] == train["frames"]

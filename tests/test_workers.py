@@ -46,7 +46,7 @@ def _recording_run(backend: str, workers: int = 2, frames: int = 130) -> Recordi
     # batches of 10 env steps (5 per worker), refits every 30: labels reach the workers by
     # conditioning at the end of a batch, and by refits
     torch.manual_seed(0)
-    cfg = RecipeConfig.from_dict({"protocol": PROTOCOL, "gate": GATE, "novice": {"kind": "gp", "features": "paper", "mean": "constant"},
+    cfg = RecipeConfig.from_dict({"protocol": PROTOCOL, "gate": GATE, "novice": {"kind": "gp", "features": "paper", "mean": "constant", "mirror": False},
                                   "collector": {"num_workers": workers, "backend": backend, "total_frames": frames}})
     learner = make_learner(cfg.novice, env=cfg.env, device="cpu", seed=0)
     dataset = LabelledReplayBuffer(max_size=frames, input_keys=["observation"])

@@ -26,8 +26,8 @@ from typing import Any
 import torch
 
 from torchrl_devdagger.config import RecipeConfig
-from torchrl_devdagger.dagger import DAggerTrainer, EnvSnapshot, GPLearner, RunCheckpoint, make_collector
-from torchrl_devdagger.dagger.trainer import BATCHED_RESUME_ERROR, WORKERS_RESUME_ERROR
+from torchrl_devdagger.dagger import DAggerTrainer, EnvSnapshot, GPLearner, RunCheckpoint, check_gate_inputs, make_collector
+from torchrl_devdagger.dagger.trainer import WORKERS_RESUME_ERROR
 from torchrl_devdagger.evaluation import evaluate_policy, normalized_score, plot_learning_curve, plot_query_timeline
 from torchrl_devdagger.evaluation.curve import LearningCurve, curve_frames
 from torchrl_devdagger.evaluation.diagnostics import run_diagnostics
@@ -53,8 +53,6 @@ def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     cfg = cfg if isinstance(cfg, RecipeConfig) else RecipeConfig.from_dict(cfg)
     if cfg.resume and not cfg.collector.in_process:
         raise ValueError(WORKERS_RESUME_ERROR)
-    if cfg.resume and cfg.collector.num_envs > 1:
-        raise ValueError(BATCHED_RESUME_ERROR)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     if cfg.threads is not None:
@@ -73,6 +71,8 @@ def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
         env = make_training_env_fns(cfg)  # one picklable factory per worker
     learner = make_learner(cfg.novice, env=cfg.env, encoder=cfg.encoder, task=cfg.task, interface=interface,
                            device=cfg.device, seed=cfg.seed)
+    if not cfg.collector.in_process:  # in-process, DAggerTrainer checks the env's gate itself
+        check_gate_inputs(make_gate(cfg.gate, seed=cfg.seed), learner.policy, novice=learner)
     pairs_key = getattr(learner, "pairs_key", None)
     dataset = make_dataset(cfg.dataset, input_key=cfg.input_key, total_frames=cfg.total_frames,
                            extra_keys=(pairs_key,) if pairs_key is not None else (), learner=learner,
@@ -140,6 +140,7 @@ def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
 
     # ---- results: results.json (last, and whole: it marks a finished run) and novice.pt
     results = _results(cfg, train, stats, seeds)
+    results["resume_exact"] = trainer.resume_exact  # False after a resume from an episode start (not a snapshot)
     if isinstance(learner, GPLearner):
         results["calibration"] = run_diagnostics(cfg, learner, dataset, run_dir, interface)
         gp = learner.module

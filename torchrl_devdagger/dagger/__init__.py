@@ -1,6 +1,7 @@
 """The DAgger loop: expert-query transform, gates, aggregated dataset, novice learners, trainer."""
-from torchrl_devdagger.dagger.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_devdagger.dagger.checkpoint import CheckpointError, can_snapshot, load_checkpoint, save_checkpoint
 from torchrl_devdagger.dagger.collectors import BACKENDS, make_collector, sync_policy
+from torchrl_devdagger.dagger.requirements import check_gate_inputs, ensure_step_counter, gate_input_keys, has_step_count
 from torchrl_devdagger.dagger.dataset import LABEL_MODES, WHEN_FULL, LabelledReplayBuffer, LowestStdWriter
 from torchrl_devdagger.dagger.gates import (
     GATES,
@@ -37,6 +38,11 @@ __all__ = [
     "BACKENDS",
     "BetaMixtureGate",
     "CheckpointError",
+    "can_snapshot",
+    "check_gate_inputs",
+    "ensure_step_counter",
+    "gate_input_keys",
+    "has_step_count",
     "DAggerTrainer",
     "EnsembleLearner",
     "ExpertQueryTransform",

@@ -21,6 +21,7 @@ __all__ = [
     "UnsafeCheckpointError",
     "save_checkpoint",
     "load_checkpoint",
+    "can_snapshot",
     "gym_env_state",
     "set_gym_env_state",
 ]
@@ -338,16 +339,47 @@ def load_checkpoint(directory: str | Path) -> tuple[dict[str, Any], Path]:
     raise CheckpointError(f"No usable checkpoint in {directory}: " + " | ".join(errors))
 
 
-def _gym_envs(env: EnvBase) -> list[Any]:
+def _base_env(env: EnvBase) -> EnvBase:
     while isinstance(env, TransformedEnv):
         env = env.base_env
-    gym_env = getattr(env, "_env", None)
+    return env
+
+
+def _snapshot_refusal(env: EnvBase) -> str | None:
+    """Why the runtime state of ``env`` cannot be snapshotted (``None``: it can)."""
+    from torchrl.envs import GymWrapper
+
+    base = _base_env(env)
+    if not isinstance(base, GymWrapper):
+        return f"a {type(base).__name__} is not a GymEnv"
+    if base.batch_size.numel() != 1 or len(base.batch_size) != 0:
+        return f"a batched {type(base).__name__} (batch_size={tuple(base.batch_size)}) is not a single env"
+    gym_env = getattr(base, "_env", None)
     if gym_env is None:
+        return f"the {type(base).__name__} holds no gymnasium env"
+    unwrapped = _wrapper_chain(gym_env)[-1]
+    if getattr(getattr(unwrapped, "np_random", None), "bit_generator", None) is None:
+        return f"the gymnasium env {type(unwrapped).__name__} has no numpy generator"
+    return None
+
+
+def can_snapshot(env: EnvBase) -> bool:
+    """Whether :func:`gym_env_state` can snapshot ``env``: a single (transformed) GymEnv over a gymnasium env.
+
+    Any other env (a custom EnvBase, a SerialEnv or ParallelEnv fleet, a vectorized gym env) is resumed
+    from a new episode instead, not bit-exactly.
+    """
+    return _snapshot_refusal(env) is None
+
+
+def _gym_envs(env: EnvBase) -> list[Any]:
+    refusal = _snapshot_refusal(env)
+    if refusal is not None:
         raise TypeError(
-            f"Cannot snapshot the runtime state of a {type(env).__name__}: exact resume supports a single "
-            "GymEnv (optionally transformed). Use collector.num_workers=1 for resumable runs."
+            f"Cannot snapshot the runtime state of a {type(_base_env(env)).__name__} ({refusal}): exact resume "
+            "supports a single GymEnv (optionally transformed); any other env resumes from a new episode."
         )
-    return [gym_env]
+    return [_base_env(env)._env]
 
 
 def _wrapper_chain(gym_env):

@@ -1,6 +1,7 @@
 """TorchRL's collectors for a DAgger run: in-process, multi-process or Ray, one factory for all three."""
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -11,8 +12,14 @@ from torchrl.envs import EnvBase
 
 from torchrl_devdagger._validation import check_choice, check_int
 from torchrl_devdagger.config.run import BACKENDS
+from torchrl_devdagger.dagger.requirements import ensure_step_counter
 
-__all__ = ["BACKENDS", "make_collector", "sync_policy"]
+__all__ = ["BACKENDS", "ensure_step_counter", "make_collector", "sync_policy"]
+
+
+def _with_step_counter(factory: Callable[[], EnvBase]) -> EnvBase:
+    """``factory()`` with a step counter (:func:`ensure_step_counter`): a worker's env (picklable as a partial)."""
+    return ensure_step_counter(factory())
 
 
 def make_collector(
@@ -46,6 +53,11 @@ def make_collector(
     each batch that changed the novice. Each multiprocessing worker runs one torch thread
     (TorchRL's ``num_sub_threads``).
 
+    Every env gets TorchRL's :class:`~torchrl.envs.StepCounter` if it counts no steps
+    (:func:`~torchrl_devdagger.dagger.ensure_step_counter`, in place for a
+    :class:`~torchrl.envs.TransformedEnv`; in each worker for env factories): the trainer reads
+    ``"step_count"``. The collector's env is ``collector.env``.
+
     Args:
         env: the env, or the workers' env factories.
         policy (TensorDictModuleBase): the novice; its parameters and buffers are the weights synced.
@@ -78,10 +90,12 @@ def make_collector(
         common["policy_device"] = policy_device
     frames_per_batch = check_int("frames_per_batch", frames_per_batch, minimum=1)
     if isinstance(env, EnvBase):
+        env = ensure_step_counter(env)
         return Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=total_frames, **common)
     factories = list(env)
     if not factories or not all(callable(f) for f in factories):
         raise TypeError("make_collector takes an env or a non-empty sequence of env factories (zero-argument callables).")
+    factories = [functools.partial(_with_step_counter, f) for f in factories]
     workers = len(factories)
     backend = check_choice("collector.backend", backend, BACKENDS)
     if frames_per_batch % workers:

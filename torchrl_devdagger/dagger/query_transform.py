@@ -7,12 +7,13 @@ from collections.abc import Callable, Sequence
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from tensordict.utils import NestedKey
-from torchrl.data import Categorical, Composite, Unbounded
+from tensordict.utils import NestedKey, unravel_key
+from torchrl.data import Categorical, Composite, OneHot, Unbounded
 from torchrl.envs.transforms import Transform
 
 from torchrl_devdagger._validation import check_choice
 from torchrl_devdagger.dagger.gates import Gate
+from torchrl_devdagger.dagger.requirements import STEP_COUNT_KEY, has_step_count, missing_step_count_message
 from torchrl_devdagger.experts.reliable import ExpertUnavailableError
 
 __all__ = ["EXPERT_FAILURE_MODES", "ExpertQueryTransform"]
@@ -61,15 +62,33 @@ class ExpertQueryTransform(Transform):
     the expert runs on the whole batch (:class:`~torchrl_devdagger.experts.PIDExpert` keeps one
     controller per env).
 
+    The label: the expert's ``expert_command_key`` entry if it writes one (the experts of this
+    project write ``"expert_action"``, a continuous command), else its action (``action_key``, what
+    any stock TorchRL actor writes). A float action is the label as it is; an integer
+    (categorical) action becomes a float label: its one-hot vector where ``label_shape`` is
+    ``(n,)`` with ``n > 1`` the number of actions, or the action index as a float ``[1]`` where
+    ``label_shape`` is ``(1,)``; a one-hot action of ``label_shape`` is cast to float. The source is
+    found from the expert's declared ``out_keys`` when the transform is built (an expert that
+    declares neither key is refused there, listing the keys it writes), else at its first call; the
+    action spec is checked against ``label_shape`` at the env's first reset; a label whose shape is not
+    ``label_shape`` is refused, naming both shapes. All of these happen before the env steps.
+
+    The expert reads its ``in_keys`` and, where the env writes them, ``"step_count"`` and
+    ``"is_init"``; an episode-aware expert (the PID) needs one of them to find episode starts, and
+    :class:`~torchrl_devdagger.dagger.DAggerTrainer` needs ``"step_count"``
+    (:func:`~torchrl_devdagger.dagger.ensure_step_counter` adds it; :meth:`check` says if it is missing).
+
     Args:
         expert (TensorDictModuleBase): reads ``observation_key`` (and ``"step_count"``), writes
-            ``expert_command_key`` and ``"action"``, e.g. :class:`~torchrl_devdagger.experts.PIDExpert`.
+            ``expert_command_key`` (the label) and/or ``"action"``, e.g.
+            :class:`~torchrl_devdagger.experts.PIDExpert`, or any TorchRL actor.
         gate (Gate): the decision rule.
         execute_expert (bool): where queried, execute the expert's action. With ``False`` the
             expert only labels. Gates that decide the takeover themselves (vanilla DAgger's beta
             mixture) are honoured either way.
         action_key (NestedKey): the policy's action. Defaults to ``"action"``.
-        expert_command_key (NestedKey): the expert's command entry. Defaults to ``"expert_action"``.
+        expert_command_key (NestedKey): the expert's command entry, the label where the expert writes
+            it (else its action is). Defaults to ``"expert_action"``.
         label_shape (sequence of int): shape of a label. Defaults to ``(1,)``.
         on_label (callable, optional): called as ``on_label(states, labels)`` the moment the
             expert labels states (``states``: the step's data of the queried envs), e.g. to
@@ -86,7 +105,7 @@ class ExpertQueryTransform(Transform):
         >>> from torchrl_devdagger.experts import PIDExpert
         >>> from torchrl_devdagger.dagger import AlwaysQuery
         >>> env = make_cartpole_env(max_steps=100)
-        >>> env.append_transform(ExpertQueryTransform(PIDExpert(), AlwaysQuery()))
+        >>> env = env.append_transform(ExpertQueryTransform(PIDExpert(), AlwaysQuery()))
         >>> data = env.rollout(100)  # the expert acts and labels every step: demonstrations
         >>> data["next", "expert_queried"].all()
         tensor(True)
@@ -96,7 +115,7 @@ class ExpertQueryTransform(Transform):
         >>> from torchrl_devdagger.experts import RetryingExpert
         >>> query = ExpertQueryTransform(RetryingExpert(PIDExpert(), timeout_s=5.0, retries=2), AlwaysQuery())
         >>> env = make_cartpole_env(max_steps=100)
-        >>> env.append_transform(query)
+        >>> env = env.append_transform(query)
         >>> data = env.rollout(100)
         >>> query.failed_error is None, data["next", "expert_failed"].any()
         (True, tensor(False))
@@ -128,7 +147,138 @@ class ExpertQueryTransform(Transform):
         self.on_label = on_label
         self.on_expert_failure = check_choice("on_expert_failure", on_expert_failure, EXPERT_FAILURE_MODES)
         self.failed_error: ExpertUnavailableError | None = None
-        self._expert_in_keys = list(dict.fromkeys([*expert.in_keys, "step_count", "is_init"]))
+        self._expert_in_keys = list(dict.fromkeys([*expert.in_keys, STEP_COUNT_KEY, "is_init"]))
+        self._num_actions: int | None = None  # of a categorical action spec, read at the first reset
+        self._spec_checked = False
+        #: where the label comes from: "command" (expert_command_key), "action" (action_key), or None
+        #: until the expert's first call (an expert that declares no out_keys)
+        self.label_source: str | None = self._declared_label_source()
+
+    # ---------------------------------------------------------------- the label's source and shape
+    def _declared_label_source(self) -> str | None:
+        declared = getattr(self.expert, "out_keys", None)
+        if not declared:
+            return None
+        declared = [unravel_key(k) for k in declared]
+        if unravel_key(self.expert_command_key) in declared:
+            source = "command"
+        elif unravel_key(self.action_key) in declared:
+            source = "action"
+        else:
+            raise ValueError(self._no_label_message(declared, "declares out_keys"))
+        if unravel_key(self.action_key) not in declared and self._may_execute():
+            raise ValueError(self._no_action_message(declared, "declares out_keys"))
+        return source
+
+    def _may_execute(self) -> bool:
+        return self.execute_expert or self.gate.decides_takeover
+
+    def _no_label_message(self, keys, verb: str) -> str:
+        return (
+            f"ExpertQueryTransform: the expert {type(self.expert).__name__} {verb} {list(keys)}, without its label: "
+            f"neither expert_command_key={self.expert_command_key!r} nor the action {self.action_key!r}. Pass "
+            "expert_command_key=<the entry holding the expert's label> to ExpertQueryTransform."
+        )
+
+    def _no_action_message(self, keys, verb: str) -> str:
+        return (
+            f"ExpertQueryTransform: the expert {type(self.expert).__name__} {verb} {list(keys)}, without the action "
+            f"{self.action_key!r} that the env executes where the expert drives. Make it write the action, or pass "
+            "execute_expert=False (the expert only labels; a gate that decides the takeover itself, "
+            "BetaMixtureGate, still needs the action)."
+        )
+
+    def _check_action_spec(self) -> None:
+        """At the first reset: the env's action spec against ``label_shape``, for labels taken from the action."""
+        self._spec_checked = True
+        try:
+            spec = self.parent.full_action_spec[self.action_key]
+        except (KeyError, AttributeError):
+            return
+        space_n = getattr(getattr(spec, "space", None), "n", None)
+        if isinstance(spec, Categorical) and not isinstance(spec, OneHot) and space_n is not None:
+            self._num_actions = int(space_n)
+        if self.label_source != "action":
+            return
+        shape = tuple(self.label_shape)
+        if self._num_actions is not None:
+            if shape != (1,) and shape != (self._num_actions,):
+                raise ValueError(
+                    f"ExpertQueryTransform: the label is the expert's categorical action {self.action_key!r} over "
+                    f"{self._num_actions} actions, which gives a label of shape ({self._num_actions},) (one-hot) or "
+                    f"(1,) (the index), not label_shape={shape}: pass label_shape=({self._num_actions},) or (1,)."
+                )
+        elif spec.dtype is not None and spec.dtype.is_floating_point:
+            batch = len(self.parent.batch_size)
+            per_env = tuple(spec.shape[batch:])
+            if per_env != shape:
+                raise ValueError(
+                    f"ExpertQueryTransform: the label is the expert's action {self.action_key!r}, of shape {per_env} "
+                    f"per env in the env's action spec, but label_shape={shape}: pass label_shape={per_env}."
+                )
+
+    def _label(self, expert_td: TensorDictBase, batch: torch.Size) -> torch.Tensor:
+        """The step's label ``[*batch, *label_shape]`` from the expert's output (see the class docstring)."""
+        if self.label_source is None:
+            written = [k for k in expert_td.keys(True, True) if k not in self._expert_in_keys]
+            if expert_td.get(self.expert_command_key, None) is not None:
+                self.label_source = "command"
+            elif expert_td.get(self.action_key, None) is not None:
+                self.label_source = "action"
+            else:
+                raise ValueError(self._no_label_message(written, "wrote"))
+        key = self.expert_command_key if self.label_source == "command" else self.action_key
+        value = expert_td.get(key, None)
+        if value is None:
+            written = [k for k in expert_td.keys(True, True) if k not in self._expert_in_keys]
+            raise ValueError(self._no_label_message(written, "wrote"))
+        if self.label_source == "action":
+            value = self._label_from_action(value, batch)
+        per_env = tuple(value.shape[len(batch):])
+        if per_env != tuple(self.label_shape) or tuple(value.shape[: len(batch)]) != tuple(batch):
+            raise ValueError(
+                f"ExpertQueryTransform: the expert's label {key!r} has shape {per_env} per env (shape "
+                f"{tuple(value.shape)} for a batch of {tuple(batch)}), but label_shape={tuple(self.label_shape)}: "
+                f"pass label_shape={per_env}, or make the expert write labels of shape {tuple(self.label_shape)}."
+            )
+        return value
+
+    def _label_from_action(self, action: torch.Tensor, batch: torch.Size) -> torch.Tensor:
+        dtype = torch.get_default_dtype()
+        if action.is_floating_point():
+            return action
+        per_env = tuple(action.shape[len(batch):])
+        shape = tuple(self.label_shape)
+        if per_env == shape:
+            return action.to(dtype)  # a one-hot action of the label's shape, or an index of shape [1]
+        if per_env in ((), (1,)):  # a categorical index
+            index = action.reshape(batch).long()
+            if shape == (1,):
+                return index.unsqueeze(-1).to(dtype)
+            n = self._num_actions if self._num_actions is not None else shape[-1]
+            if len(shape) == 1 and shape[0] == n and n > 1:
+                if bool(((index < 0) | (index >= n)).any()):
+                    raise ValueError(
+                        f"ExpertQueryTransform: the expert's categorical action {self.action_key!r} is out of "
+                        f"[0, {n}) (label_shape={shape}): {index.flatten().tolist()[:8]}."
+                    )
+                return torch.nn.functional.one_hot(index, n).to(dtype)
+        raise ValueError(
+            f"ExpertQueryTransform: the expert's integer action {self.action_key!r} has shape {per_env} per env, which "
+            f"gives no label of label_shape={shape}: a categorical index gives label_shape (1,) or (number of "
+            f"actions,) (one-hot); a one-hot action gives its own shape."
+        )
+
+    def check(self, env=None) -> None:
+        """Raises a ``ValueError`` for what this transform needs of ``env`` (default: its parent) and lacks.
+
+        The trainer needs the env's ``"step_count"`` (add TorchRL's StepCounter with
+        :func:`~torchrl_devdagger.dagger.ensure_step_counter`). The expert's label source was checked when
+        the transform was built, and the action spec is at the env's first reset.
+        """
+        env = self.parent if env is None else env
+        if env is not None and not has_step_count(env):
+            raise ValueError(missing_step_count_message("ExpertQueryTransform"))
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         novice_action = tensordict.get(self.action_key)
@@ -149,18 +299,24 @@ class ExpertQueryTransform(Transform):
                 stacklevel=2,
             )
             return self._act_as_novice(tensordict, novice_action, failed_now=True)
-        command = expert_td.get(self.expert_command_key)
-        expert_action = expert_td.get(self.action_key)
+        batch_ndim = len(tensordict.batch_size)
+        command = self._label(expert_td, tensordict.batch_size)
+        expert_action = expert_td.get(self.action_key, None)
 
         decision = self.gate.decide(tensordict)
         if self.execute_expert or self.gate.decides_takeover:
             execute = decision.execute_expert
         else:
             execute = torch.zeros_like(decision.execute_expert)
-        batch_ndim = len(tensordict.batch_size)
-        executed_action = torch.where(
-            _broadcastable(execute, novice_action.ndim), expert_action.to(novice_action.dtype), novice_action
-        )
+        if expert_action is None:
+            if bool(execute.any()):
+                written = [k for k in expert_td.keys(True, True) if k not in self._expert_in_keys]
+                raise ValueError(self._no_action_message(written, "wrote"))
+            executed_action = novice_action
+        else:
+            executed_action = torch.where(
+                _broadcastable(execute, novice_action.ndim), expert_action.to(novice_action.dtype), novice_action
+            )
         tensordict.set(self.action_key, executed_action)
 
         query = decision.query
@@ -217,6 +373,8 @@ class ExpertQueryTransform(Transform):
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        if not self._spec_checked:
+            self._check_action_spec()
         spec = self._record_specs(tensordict_reset.batch_size, tensordict_reset.device)
         for key, leaf in spec.items():
             if key not in tensordict_reset.keys():

@@ -21,19 +21,39 @@ from tensordict.utils import NestedKey
 from torchrl.collectors import BaseCollector, Collector
 
 from torchrl_devdagger._validation import check_int
+from torchrl_devdagger.dagger.checkpoint import _snapshot_refusal as snapshot_refusal
 from torchrl_devdagger.dagger.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_devdagger.dagger.collectors import sync_policy
 from torchrl_devdagger.dagger.dataset import LabelledReplayBuffer
 from torchrl_devdagger.dagger.learners import NoviceLearner
 from torchrl_devdagger.dagger.query_transform import ExpertQueryTransform
+from torchrl_devdagger.dagger.requirements import (
+    STEP_COUNT_KEY,
+    check_gate_inputs,
+    has_step_count,
+    missing_step_count_message,
+)
 from torchrl_devdagger.dagger.resume import EnvSnapshot, find_transform
 from torchrl_devdagger.dagger.stats import TrainResult, time_ordered
 from torchrl_devdagger.experts.reliable import ExpertUnavailableError
 
-__all__ = ["DAggerTrainer", "RunCheckpoint", "TrainResult", "WORKERS_RESUME_ERROR", "BATCHED_RESUME_ERROR"]
+__all__ = ["DAggerTrainer", "RunCheckpoint", "TrainResult", "WORKERS_RESUME_ERROR", "BATCHED_RESUME_ERROR",
+           "NOT_EXACT_RESUME_WARNING"]
 
 _FORMAT = "torchrl-devdagger-checkpoint"
 
+WORKERS_RESUME_ERROR = (
+    "resume is not supported for a run on collector workers (collector.num_workers > 1 or collector.backend=ray): the "
+    "envs, experts and gates live in the worker processes, and the checkpoint cannot read their state (a gate's warm-up "
+    "count, quantile history or random generator, an expert's controller), so a resumed run would restart every "
+    "worker's gate (warming up again, replaying its random draws) instead of continuing it. Rerun from scratch, or "
+    "collect in-process (collector.num_workers=1, collector.backend=multiprocessing; any env, a fleet of "
+    "collector.num_envs envs included) for resumable runs (the checkpoints of a run on workers still hold the "
+    "novice, the dataset and the results so far)."
+)
+
+# No longer raised by the library: runs over several envs (a SerialEnv fleet) resume from the next episode
+# start (DAggerTrainer.resume_exact is then False). Kept for the callers that import it.
 BATCHED_RESUME_ERROR = (
     "resume is not supported for a run over several envs (collector.num_envs > 1, a batched env): exact "
     "resume needs the runtime state of every gymnasium env inside the SerialEnv and of its buffers, which "
@@ -41,12 +61,10 @@ BATCHED_RESUME_ERROR = (
     "(the checkpoints of a fleet run still hold the novice, the dataset, the gate and the results so far)."
 )
 
-WORKERS_RESUME_ERROR = (
-    "resume is not supported for a run on collector workers (collector.num_workers > 1 or collector.backend=ray): the envs, "
-    "experts and gates live in the worker processes, whose runtime state the checkpoint does not hold. "
-    "Rerun from scratch, or collect in-process (collector.num_workers=1, collector.backend=multiprocessing) "
-    "for resumable runs (the checkpoints of a run on workers still hold the novice, the dataset and the "
-    "results so far)."
+NOT_EXACT_RESUME_WARNING = (
+    "Resuming {where} from the next episode start, not bit-exactly: {why}. Every label of the checkpoint is kept "
+    "(none is collected twice), the novice, dataset, gate, expert, RNG and counters are restored, and the "
+    "interrupted episode is not continued (DAggerTrainer.resume_exact is False)."
 )
 
 
@@ -57,8 +75,14 @@ class RunCheckpoint:
     build the collector for the remaining :attr:`frames`, and pass it to :class:`DAggerTrainer`
     (``checkpoint=``), which restores the rest.
 
+    Any in-process run resumes. A checkpoint that holds the env's runtime state (:attr:`exact`: a
+    single GymEnv with an :class:`EnvSnapshot`) continues the killed episode bit-exactly; any other
+    (a custom env, a SerialEnv fleet) resumes from the next episode start, with every label of the
+    checkpoint kept and none collected twice (the trainer's :attr:`DAggerTrainer.resume_exact` is then
+    ``False``).
+
     Raises:
-        ValueError: for a checkpoint of a run over several envs or on workers (not resumable).
+        ValueError: for a checkpoint of a run on collector workers (not resumable, see ``WORKERS_RESUME_ERROR``).
         CheckpointError: when no checkpoint can be read.
     """
 
@@ -66,20 +90,50 @@ class RunCheckpoint:
         self.state, self.path = load_checkpoint(run_dir)
         if not self.state.get("in_process", True) or int(self.state.get("num_workers", 1)) != 1:
             raise ValueError(WORKERS_RESUME_ERROR)
-        if int(self.state.get("num_envs", 1)) != 1:
-            raise ValueError(BATCHED_RESUME_ERROR)
 
     @property
     def frames(self) -> int:
         """Env steps the run had collected."""
         return int(self.state["result"]["frames"])
 
-    def restore_env(self, env) -> None:
-        """Arms the env's :class:`EnvSnapshot` so that its next reset continues the run's episode."""
+    @property
+    def num_envs(self) -> int:
+        """Envs the run collected from."""
+        return int(self.state.get("num_envs", 1))
+
+    @property
+    def exact(self) -> bool:
+        """Whether this checkpoint holds the env's runtime state, so that a resume continues the killed episode
+        bit-exactly (with :meth:`restore_env` called before the collector is built)."""
+        return self.state.get("env") is not None
+
+    @property
+    def resume_exact(self) -> bool:
+        """Whether the run up to this checkpoint was bit-exact: never resumed, or only resumed exactly."""
+        return bool(self.state.get("resume_exact", True))
+
+    def restore_env(self, env) -> bool:
+        """Arms the env's :class:`EnvSnapshot` so that its next reset continues the run's episode.
+
+        Returns whether it did: ``False`` for a checkpoint without the env's state (:attr:`exact` is
+        ``False``: the collector's first reset starts a new episode), for which the env needs no
+        :class:`EnvSnapshot`.
+
+        Raises:
+            ValueError: for an exact checkpoint and an env without an :class:`EnvSnapshot`.
+        """
         snapshot = find_transform(env, EnvSnapshot)
+        if not self.exact:
+            if snapshot is not None:
+                snapshot.arm(None)
+            return False
         if snapshot is None:
-            raise ValueError("RunCheckpoint.restore_env: the env has no EnvSnapshot transform (append one last).")
+            raise ValueError(
+                "RunCheckpoint.restore_env: the checkpoint holds the env's runtime state but the env has no "
+                "EnvSnapshot transform: append EnvSnapshot() last, as the run that wrote the checkpoint did."
+            )
         snapshot.arm(self.state.get("env"))
+        return True
 
 
 class DAggerTrainer:
@@ -109,6 +163,19 @@ class DAggerTrainer:
         checkpoint (RunCheckpoint, optional): the checkpoint to continue from.
         callbacks (sequence of callables): ``callback(trainer)`` after every batch (before its
             checkpoint); must not draw from torch's global RNG.
+
+    Before any env step the trainer checks the in-process env and novice: the env must write
+    ``"step_count"`` (:func:`~torchrl_devdagger.dagger.ensure_step_counter`; :func:`make_collector`
+    adds it), and a gate that reads the novice's std must get it from the novice
+    (:func:`~torchrl_devdagger.dagger.check_gate_inputs`). Both raise a ``ValueError`` that says what is
+    missing.
+
+    Attributes:
+        resume_exact (bool): whether this run is, as far as resumes go, the run an uninterrupted one
+            would be: ``True`` for a new run and after exact resumes (a single GymEnv with an
+            :class:`EnvSnapshot`), ``False`` once a resume continued from a new episode (any other env,
+            or an env not restored with :meth:`RunCheckpoint.restore_env`). Kept in the checkpoints.
+        resumes (int): how many times the run was resumed.
 
     Examples:
         >>> from torchrl_devdagger.dagger import GPLearner, LabelledReplayBuffer, UncertaintyGate, make_collector
@@ -160,7 +227,13 @@ class DAggerTrainer:
                 "The collector's env has no ExpertQueryTransform: append one with "
                 "env.append_transform(ExpertQueryTransform(expert, gate)) before building the collector."
             )
-        self._snapshot = find_transform(env, EnvSnapshot) if self.num_envs == 1 else None
+        if self.in_process:
+            if not has_step_count(env):
+                raise ValueError(missing_step_count_message("DAggerTrainer"))
+            check_gate_inputs(self.query.gate, learner.policy, env, novice=learner)
+        self._snapshot = find_transform(env, EnvSnapshot)
+        self.resume_exact = True
+        self.resumes = 0
         if self.query is not None:
             self.query.on_label = self._on_label
         self._refit_frames = self.num_envs * -(-self.refit_every // self.num_envs)
@@ -192,6 +265,8 @@ class DAggerTrainer:
         On workers the novice is also conditioned on the batch's expert labels here (in-process it
         was, label by label, during the batch).
         """
+        if data.get(STEP_COUNT_KEY, None) is None:
+            raise ValueError(missing_step_count_message("DAggerTrainer.store"))
         data = time_ordered(data, self.num_envs, self.result.frames)
         rows = self.dataset.extend_labelled(data)
         self._previous_executed, self._threshold, self._lengths = self.result.record(data, rows, self._previous_executed)
@@ -322,9 +397,13 @@ class DAggerTrainer:
             "previous_executed": self._previous_executed,
             "labels_since_refit": self._labels_since_refit,
             "logger": self.logger.state_dict() if hasattr(self.logger, "state_dict") else None,
+            "resume_exact": self.resume_exact,
+            "resumes": self.resumes,
         }
-        if self._snapshot is not None:
-            state["env"] = self._snapshot.state()
+        env_state = self._snapshot.state() if self._snapshot is not None and self.in_process else None
+        if env_state is not None:
+            state["env"] = env_state
+        state["exact"] = env_state is not None  # a resume from this checkpoint continues the episode bit-exactly
         save_checkpoint(self.run_dir, state, extra_dirs={"dataset": self._dump_dataset})
 
     def _dump_dataset(self, path: Path) -> None:
@@ -335,9 +414,17 @@ class DAggerTrainer:
     def _restore(self, checkpoint: RunCheckpoint) -> None:
         if not self.in_process:
             raise ValueError(WORKERS_RESUME_ERROR)
-        if self.num_envs != 1:
-            raise ValueError(BATCHED_RESUME_ERROR)
+        if checkpoint.num_envs != self.num_envs:
+            raise ValueError(
+                f"The checkpoint {checkpoint.path} was written by a run over {checkpoint.num_envs} env(s); this "
+                f"trainer collects from {self.num_envs} (num_envs): resume with the run's env."
+            )
         state = checkpoint.state
+        exact, why = self._resumes_exactly(checkpoint)
+        if not exact:
+            warnings.warn(NOT_EXACT_RESUME_WARNING.format(where=f"from {checkpoint.path}", why=why), stacklevel=3)
+        self.resume_exact = checkpoint.resume_exact and exact
+        self.resumes = int(state.get("resumes", 0)) + 1
         self.result = TrainResult.from_dict(state["result"])
         self.learner.load_state_dict(state["learner"])
         self.query.gate.load_state_dict(state["gate"])
@@ -355,6 +442,24 @@ class DAggerTrainer:
                 stacklevel=3,
             )
         torch.set_rng_state(state["torch_rng"])
+
+    def _resumes_exactly(self, checkpoint: RunCheckpoint) -> tuple[bool, str]:
+        """Whether the collector's env continues the checkpoint's episode (and why not)."""
+        snapshot = self._snapshot
+        if not checkpoint.exact:
+            refusal = snapshot_refusal(self.env)
+            return False, "the checkpoint holds no runtime state of the env (" + (
+                refusal if refusal else "the run that wrote it had no EnvSnapshot transform") + ")"
+        if snapshot is None:
+            return False, "the env has no EnvSnapshot transform"
+        if snapshot.restored:
+            return True, ""
+        if snapshot.armed and not snapshot.has_reset:
+            return True, ""  # restored at the collector's first reset
+        if snapshot.armed:  # armed after the collector's first reset: a later reset must not restore it
+            snapshot.disarm()
+            return False, "RunCheckpoint.restore_env(env) was called after the collector was built (its first reset)"
+        return False, "RunCheckpoint.restore_env(env) was not called before the collector was built"
 
 
 def _controller_state(expert) -> dict[str, Any] | None:
