@@ -131,10 +131,13 @@ def test_the_k_way_novice_of_mountain_car_acts_with_every_action_it_learned():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", ["pendulum_swingup", "mountain_car", "continuous_cartpole"])
-def test_each_shipped_task_runs_the_recipe_and_reports_its_metric(tmp_path, task):
+@pytest.mark.parametrize("task,extra", [
+    ("pendulum_swingup", ()), ("mountain_car", ()), ("continuous_cartpole", ()),
+    ("pendulum_swingup", ("env.from_pixels=true", "encoder.max_iterations=2", "env.frame_size=32", "encoder.blocks=2")),
+])
+def test_each_shipped_task_runs_the_recipe_and_reports_its_metric(tmp_path, task, extra):
     cfg = recipe_cfg(f"task={task}", "collector.total_frames=60", "collector.refit_every=30", "protocol.max_steps=30",
-                     "protocol.eval_episodes=2", base=("diagnostics.episodes=1", "logger=none", "progress=false"))
+                     "protocol.eval_episodes=2", *extra, base=("diagnostics.episodes=1", "logger=none", "progress=false"))
     results = run_recipe(cfg, tmp_path)
     assert results["task"] == task
     for name in ("novice", "expert", "random"):

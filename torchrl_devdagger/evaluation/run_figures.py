@@ -78,7 +78,7 @@ def plot_learning_curve(
         path: the PNG to write (parent folders are created), e.g. ``run_dir / "curves.png"``.
         metric: ``"mean_return"`` (default), ``"mean_balanced_duration"``, ``"success_rate"`` or any
             key the points hold.
-        title: the figure title; default the protocol and seed where ``results`` has them.
+        title: the figure title; default the task, protocol and seed where ``results`` has them.
 
     Returns:
         the path written.
@@ -127,7 +127,8 @@ def plot_learning_curve(
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=8, loc="best")
     if title is None:
-        parts = [str(results[k]) for k in ("protocol",) if k in results]
+        parts = [str(results[k]) for k in ("task",) if k in results]
+        parts += [f"{results['protocol']} protocol"] if "protocol" in results else []
         if "seed" in results:
             parts.append(f"seed {results['seed']}")
         title = "learning curve" + (f" ({', '.join(parts)})" if parts else "")
