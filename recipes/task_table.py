@@ -80,7 +80,7 @@ def summarize_row(results: list[dict], policy: str = "novice") -> dict:
 
 
 def format_markdown(task: str, summaries: list[tuple[str, dict]], header: str) -> str:
-    lines = [header, "", "| row | return (95% CI) | normalized score (95% CI over seeds) | success | expert labels | minutes a run |",
+    lines = [header, "", "| row | return (95% CI) | normalized score (95% CI over seeds) | success | expert labels | training minutes a run |",
              "|---|---|---|---|---|---|"]
     for title, s in summaries:
         success = "-" if s["success_rate"] is None else f"{s['success_rate']:.0%}"
@@ -122,9 +122,10 @@ def main() -> None:
         command += f" --first-seed {args.first_seed}"
     if args.rows != ",".join(ROWS):
         command += f" --rows {args.rows}"
-    commits = sorted({r.get("commit", "?") for r in every})
+    commits = sorted({r.get("commit", "not recorded") for r in every})
     protocol = every[0]["protocol"] if every else "?"
-    header = (f"{args.task}, {protocol} protocol ({PROTOCOLS.get(protocol, '')}), seeds {seeds.start}-{seeds.stop - 1}, "
+    steps = PROTOCOLS[protocol].max_steps if protocol in PROTOCOLS else "?"
+    header = (f"{args.task}, {protocol} protocol ({steps}-step episodes), seeds {seeds.start}-{seeds.stop - 1}, "
               f"measured {today()} (`{command}`; commit {', '.join(commits)})")
     text = format_markdown(args.task, summaries, header)
     print("\n" + text)

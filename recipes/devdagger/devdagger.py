@@ -172,6 +172,7 @@ def _results(cfg: RecipeConfig, train, stats, seeds) -> dict[str, Any]:
     if "expert" in stats:  # paired: the three policies on the same evaluation seeds
         extra["normalized_score"] = normalized_score(novice, stats["expert"], stats["random"])
     return {
+        "commit": _git_commit(),
         "task": cfg.task.name,
         "metric": cfg.task.metric,
         "protocol": cfg.protocol.name,
@@ -220,6 +221,21 @@ def format_table(results: dict[str, Any]) -> str:
             rows.append(row + ((f"{s['success_rate']:.0%}" if s.get("success_rate") is not None else "-",) if success else ()))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(row, widths)) for row in rows)
+
+
+def _git_commit() -> str:
+    """The commit of the code that ran (``+dirty`` with uncommitted changes), or ``unknown`` outside a git checkout."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[2]
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
+                                timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True,
+                               text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return commit + ("+dirty" if dirty else "")
 
 
 def _write_atomically(path: Path, write) -> None:

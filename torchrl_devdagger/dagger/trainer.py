@@ -30,6 +30,7 @@ from torchrl_devdagger.dagger.query_transform import ExpertQueryTransform
 from torchrl_devdagger.dagger.requirements import (
     STEP_COUNT_KEY,
     check_gate_inputs,
+    gate_input_keys,
     has_step_count,
     missing_step_count_message,
 )
@@ -236,6 +237,9 @@ class DAggerTrainer:
         self.resumes = 0
         if self.query is not None:
             self.query.on_label = self._on_label
+        # the score the query timeline records: the std the gate reads (the predictive std for gates with none)
+        std_keys = [key for _, attribute, key in gate_input_keys(self.query.gate) if attribute == "std_key"] if self.query else []
+        self._score_key = std_keys[0] if std_keys else "scale"
         self._refit_frames = self.num_envs * -(-self.refit_every // self.num_envs)
         self.result = TrainResult(num_envs=self.num_envs)
         self._previous_executed: torch.Tensor | None = None
@@ -269,7 +273,8 @@ class DAggerTrainer:
             raise ValueError(missing_step_count_message("DAggerTrainer.store"))
         data = time_ordered(data, self.num_envs, self.result.frames)
         rows = self.dataset.extend_labelled(data)
-        self._previous_executed, self._threshold, self._lengths = self.result.record(data, rows, self._previous_executed)
+        self._previous_executed, self._threshold, self._lengths = self.result.record(
+            data, rows, self._previous_executed, score_key=self._score_key)
         self._labels_since_refit += len(rows)
         self._last_batch = data
         self._novice_changed = False
