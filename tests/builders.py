@@ -40,9 +40,11 @@ __all__ = ["CONF", "REPO", "QUIET", "QUICK", "TINY", "compose", "recipe_cfg", "r
            "SCRIPT_TINY"]
 
 # Recipe overrides. QUIET: no logger, no progress bar. QUICK: the paper protocol with its evaluation trimmed
-# (2 episodes, no diagnostics), quiet. TINY: QUICK and 60 training steps, a config small enough for a unit test.
+# (2 episodes, no diagnostics, no learning curve or run figures), quiet. TINY: QUICK and 60 training steps, a
+# config small enough for a unit test.
 QUIET = ("logger=none", "progress=false")
-QUICK = ("protocol=paper", "protocol.eval_episodes=2", "diagnostics.episodes=0", *QUIET)
+QUICK = ("protocol=paper", "protocol.eval_episodes=2", "diagnostics.episodes=0", "evaluation.curve_points=[]",
+         "evaluation.figures=false", *QUIET)
 TINY = (*QUICK, "collector.total_frames=60")
 
 

@@ -212,6 +212,7 @@ def test_a_capped_run_keeps_the_dataset_and_the_gp_bounded(when_full):
     torch.testing.assert_close(y[:50].float(), rows["label"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("when_full", ["drop_oldest", "drop_lowest_std"])
 def test_resume_after_eviction_gives_the_same_dataset_and_novice(tmp_path, when_full):
     options = dict(when_full=when_full, frames=300, max_size=40, gate=UncertaintyGate(0.05))

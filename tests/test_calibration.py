@@ -197,6 +197,7 @@ def _is_png(path) -> bool:
         return f.read(8) == PNG_MAGIC and os.path.getsize(path) > 1000
 
 
+@pytest.mark.slow
 def test_plots_write_pngs(tmp_path, state_novice):
     policy, train, heldout = state_novice
     g = torch.Generator().manual_seed(3)

@@ -197,6 +197,7 @@ def test_single_env_runs_are_unchanged_by_the_fleet_options(tmp_path):
     assert base["train"]["labels_per_env"] == [base["expert_labels"]] and base["train"]["num_envs"] == 1
 
 
+@pytest.mark.slow
 def test_devdagger_recipe_with_eight_envs_and_a_budget_of_one(tmp_path):
     warmup = 5
     cfg = recipe_cfg("collector.num_envs=8", "gate.fleet_budget=1", "collector.total_frames=160", f"gate.warmup_steps={warmup}",

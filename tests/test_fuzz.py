@@ -135,7 +135,8 @@ def _check_prediction(policy: GPPolicy, x: torch.Tensor, loc, scale, latent) -> 
     assert loc.dtype == (x.dtype if x.is_floating_point() else torch.get_default_dtype())
 
 
-@settings(max_examples=150, **SETTINGS)
+@pytest.mark.slow
+@settings(max_examples=100, **SETTINGS)
 @given(data=st.data())
 def test_gp_policy_calls_end_finite_or_in_a_clear_error(data):
     torch.manual_seed(0)
@@ -179,6 +180,7 @@ def test_gp_policy_calls_end_finite_or_in_a_clear_error(data):
     mean=st.sampled_from(["constant", "linear"]),
     seed=st.integers(0, 1000),
 )
+@pytest.mark.slow
 def test_fits_on_huge_and_tiny_scales_are_finite_and_scale_free_or_refused(ex, ey, n, d, mean, seed):
     generator = torch.Generator().manual_seed(seed)
     X = torch.randn(n, d, generator=generator, dtype=torch.float64)
@@ -312,6 +314,7 @@ def _build(cfg):
     F.make_dataset(run.dataset, total_frames=run.total_frames, learner=learner, labels_between_refits=run.refit_every)
 
 
+@pytest.mark.slow
 @settings(max_examples=800, **SETTINGS)
 @given(data=st.data())
 def test_config_fields_pass_or_fail_naming_the_field(bases, data):

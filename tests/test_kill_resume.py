@@ -217,6 +217,7 @@ def _assert_same_training(reference: DAggerTrainer, resumed: DAggerTrainer) -> N
     torch.testing.assert_close(reference.learner.policy(probe.clone())["loc"], resumed.learner.policy(probe.clone())["loc"])
 
 
+@pytest.mark.slow
 def test_resume_with_random_actions_gives_the_same_run(tmp_path):
     reference = cartpole_trainer(tmp_path / "a", frames=420, random_action_prob=0.3)
     reference.train()

@@ -56,6 +56,7 @@ def test_config_errors_fail_before_any_work(tmp_path, change, field):
     assert not (tmp_path / "run").exists(), "nothing should be written for a bad config"
 
 
+@pytest.mark.slow
 def test_run_recipe_in_process_writes_results(tmp_path):
     results = run_recipe(_config(), tmp_path)
     on_disk = json.loads((tmp_path / "results.json").read_text())

@@ -51,6 +51,7 @@ def test_evaluation_options_are_checked():
         EvaluationConfig.from_dict({"curve_epsiodes": 3})
 
 
+@pytest.mark.slow
 def test_learning_curve_does_not_change_the_run(tmp_path):
     """Evaluating during training (own envs, forked RNG) leaves labels, episodes and the final novice as they were."""
     def run(name, extra):
@@ -77,6 +78,7 @@ def test_gated_query_rate_leaves_the_warm_up_out():
     assert gated_query_rate(runs) == pytest.approx((10 / 980 + 10 / 1000) / 2)
 
 
+@pytest.mark.slow
 def test_run_jobs_reuses_results_passes_rates_and_survives_a_failing_job(tmp_path):
     jobs = [
         Job("dev/0", "dev", 0, str(tmp_path / "dev0"), "devdagger", TINY),

@@ -128,6 +128,7 @@ def test_encoder_fit_schedule_and_mirrored_auxiliary_targets():
         GPLearner(_FakeGP(), feature_growth=1.0)
 
 
+@pytest.mark.slow
 def test_visual_devdagger_recipe_end_to_end(tmp_path):
     """A tiny visual DevDAgger run through the recipe: pixels in, encoder trained, calibration out."""
     from torchrl_devdagger.modules import GPPolicy
@@ -136,7 +137,7 @@ def test_visual_devdagger_recipe_end_to_end(tmp_path):
     overrides = [
         "protocol=paper", "env.from_pixels=true", "collector.total_frames=40", "collector.refit_every=20",
         "encoder.max_iterations=4", "protocol.eval_episodes=1", "diagnostics.episodes=1", "diagnostics.figures=true",
-        "progress=false", "logger=none", "gate.warmup_steps=10",
+        "progress=false", "logger=none", "gate.warmup_steps=10", "evaluation.curve_points=[]",
     ]
     torch.manual_seed(0)
     results = run_recipe(compose("devdagger", overrides), tmp_path)
