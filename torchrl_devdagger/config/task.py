@@ -80,7 +80,6 @@ class TaskConfig(ConfigBase):
         metric: ``return`` or ``balanced_duration`` (cart-pole; equal to its return): what tables report.
         success: ``null``, ``reached_goal`` (the episode terminated before its cap), or
             ``{return_at_least: <level>}``.
-        state_names: names of the observation's dims (for the diagnostics' figures; ``null``: ``s0, s1, ...``).
 
     A task's yaml file (``recipes/conf/task/<name>.yaml``) also picks the task's protocol and novice presets
     (hydra defaults), which the command line's ``protocol=...`` and ``novice=...`` override.
@@ -96,7 +95,6 @@ class TaskConfig(ConfigBase):
     symmetry: Optional[str] = "cartpole"
     metric: str = "balanced_duration"
     success: Any = None
-    state_names: Optional[List[str]] = dataclasses.field(default_factory=lambda: ["x", "x_dot", "theta", "theta_dot"])
 
     def validate(self) -> None:
         name = self.label
@@ -117,10 +115,6 @@ class TaskConfig(ConfigBase):
             self.symmetry = check_choice(name("symmetry"), self.symmetry, SYMMETRIES)
         self.metric = check_choice(name("metric"), self.metric, METRICS)
         self.success = self._check_success(self.success)
-        if self.state_names is not None:
-            if not isinstance(self.state_names, (list, tuple)) or not all(isinstance(s, str) for s in self.state_names):
-                raise ValueError(f"{name('state_names')}={self.state_names!r} is not allowed: a list of names, or null.")
-            self.state_names = list(self.state_names)
 
     # ------------------------------------------------------------------ checks
     def _check_env(self, env: Any) -> dict[str, Any]:

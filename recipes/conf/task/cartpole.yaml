@@ -13,4 +13,3 @@ features: paper              # theta*100, theta_dot*10 (the paper's); state: all
 symmetry: cartpole           # odd: (-x, -u) is a valid label too (novice.mirror)
 metric: balanced_duration    # steps balanced (= the return: reward 1 a step)
 success: null
-state_names: [x, x_dot, theta, theta_dot]

@@ -12,4 +12,3 @@ features: paper
 symmetry: cartpole
 metric: balanced_duration
 success: null
-state_names: [x, x_dot, theta, theta_dot]

@@ -18,4 +18,3 @@ features: null
 symmetry: null
 metric: return
 success: null
-state_names: null

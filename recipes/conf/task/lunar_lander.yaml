@@ -17,4 +17,3 @@ features: null
 symmetry: null
 metric: return
 success: {return_at_least: 200}
-state_names: [x, y, vx, vy, angle, angular_velocity, left_leg, right_leg]

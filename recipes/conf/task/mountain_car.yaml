@@ -16,4 +16,3 @@ features: {indices: [0, 1], scales: [1.0, 10.0]}   # position, velocity * 10: co
 symmetry: null
 metric: return
 success: reached_goal
-state_names: [position, velocity]

@@ -16,4 +16,3 @@ features: null               # [cos theta, sin theta, theta_dot] as they are (th
 symmetry: null
 metric: return
 success: null
-state_names: [cos_theta, sin_theta, theta_dot]
