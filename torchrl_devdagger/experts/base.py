@@ -8,7 +8,7 @@ from tensordict.utils import NestedKey
 
 from torchrl_devdagger._validation import check_choice, check_positive
 
-__all__ = ["CartPoleExpert"]
+__all__ = ["CartPoleExpert", "TaskExpert"]
 
 
 class CartPoleExpert(TensorDictModuleBase):
@@ -76,3 +76,31 @@ class CartPoleExpert(TensorDictModuleBase):
 
     def reset(self) -> None:
         """Forgets any internal state (no-op for stateless experts)."""
+
+
+class TaskExpert(TensorDictModuleBase):
+    """Base class of a stateless expert of another task: reads ``observation_key``, writes the label under
+    ``command_key`` and the env action under ``action_key`` (subclasses implement ``forward``).
+
+    Args:
+        observation_key (NestedKey): where the state is read. Defaults to ``"observation"``.
+        command_key (NestedKey): where the label is written. Defaults to ``"expert_action"``.
+        action_key (NestedKey): where the env action is written. Defaults to ``"action"``.
+    """
+
+    def __init__(
+        self,
+        *,
+        observation_key: NestedKey = "observation",
+        command_key: NestedKey = "expert_action",
+        action_key: NestedKey = "action",
+    ):
+        super().__init__()
+        self.observation_key = observation_key
+        self.command_key = command_key
+        self.action_key = action_key
+        self.in_keys = [observation_key]
+        self.out_keys = [command_key, action_key]
+
+    def reset(self) -> None:
+        """No-op: the expert keeps no state."""

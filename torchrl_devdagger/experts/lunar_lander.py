@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
-from tensordict.utils import NestedKey
+
+from torchrl_devdagger.experts.base import TaskExpert
 
 __all__ = ["LunarLanderHeuristicExpert", "gymnasium_lunar_lander_heuristic"]
 
@@ -26,7 +26,7 @@ def gymnasium_lunar_lander_heuristic():
     return heuristic
 
 
-class LunarLanderHeuristicExpert(TensorDictModuleBase):
+class LunarLanderHeuristicExpert(TaskExpert):
     """Gymnasium's ``LunarLander`` heuristic controller, continuous branch, for ``[*batch, 8]`` observations.
 
     The observation ``s`` is ``[x, y, vx, vy, angle, angular velocity, leg 1 contact, leg 2
@@ -64,20 +64,6 @@ class LunarLanderHeuristicExpert(TensorDictModuleBase):
         torch.Size([5, 2])
     """
 
-    def __init__(
-        self,
-        *,
-        observation_key: NestedKey = "observation",
-        command_key: NestedKey = "expert_action",
-        action_key: NestedKey = "action",
-    ):
-        super().__init__()
-        self.observation_key = observation_key
-        self.command_key = command_key
-        self.action_key = action_key
-        self.in_keys = [observation_key]
-        self.out_keys = [command_key, action_key]
-
     @staticmethod
     def heuristic(observation: torch.Tensor) -> torch.Tensor:
         """The clipped action float32 ``[*batch, 2]`` for observations ``[*batch, 8]``."""
@@ -97,6 +83,3 @@ class LunarLanderHeuristicExpert(TensorDictModuleBase):
         tensordict.set(self.command_key, action)
         tensordict.set(self.action_key, action.clone())
         return tensordict
-
-    def reset(self) -> None:
-        """Forgets any internal state (a no-op: the expert is stateless)."""

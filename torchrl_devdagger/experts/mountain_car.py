@@ -5,8 +5,8 @@ import math
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
-from tensordict.utils import NestedKey
+
+from torchrl_devdagger.experts.base import TaskExpert
 
 __all__ = ["MountainCarExpert"]
 
@@ -15,7 +15,7 @@ _NUM_ACTIONS = 3
 _VALLEY_BOTTOM = -math.pi / 6  # the height sin(3 x) is lowest at x = -pi / 6
 
 
-class MountainCarExpert(TensorDictModuleBase):
+class MountainCarExpert(TaskExpert):
     """Pushes the car the way it is moving, so that each swing climbs higher, until the goal.
 
     The observation is ``[*batch, 2] = [position, velocity]``. The action is ``2`` (push right)
@@ -51,20 +51,6 @@ class MountainCarExpert(TensorDictModuleBase):
 
     num_actions: int = _NUM_ACTIONS
 
-    def __init__(
-        self,
-        *,
-        observation_key: NestedKey = "observation",
-        command_key: NestedKey = "expert_action",
-        action_key: NestedKey = "action",
-    ):
-        super().__init__()
-        self.observation_key = observation_key
-        self.command_key = command_key
-        self.action_key = action_key
-        self.in_keys = [observation_key]
-        self.out_keys = [command_key, action_key]
-
     def choose(self, observation: torch.Tensor) -> torch.Tensor:
         """The action (int64 ``[*batch]``) for observations ``[*batch, 2]``."""
         position, velocity = observation.unbind(-1)
@@ -76,6 +62,3 @@ class MountainCarExpert(TensorDictModuleBase):
         tensordict.set(self.command_key, torch.nn.functional.one_hot(action, _NUM_ACTIONS).to(torch.float32))
         tensordict.set(self.action_key, action)
         return tensordict
-
-    def reset(self) -> None:
-        """Forgets any internal state (a no-op: the expert is stateless)."""

@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
 from torchrl_devdagger._validation import check_positive
+from torchrl_devdagger.experts.base import TaskExpert
 
 __all__ = ["PendulumSwingUpExpert"]
 
@@ -16,7 +16,7 @@ _PENDULUM_MAX_TORQUE = 2.0  # the env's action bounds
 _KICK_SPEED = 1e-3  # below this |th_dot| (rad/s) the swing-up kicks with the full torque
 
 
-class PendulumSwingUpExpert(TensorDictModuleBase):
+class PendulumSwingUpExpert(TaskExpert):
     """Swings the pendulum up by energy pumping and holds it upright with a PD (LQR) law.
 
     The state is read from the observation ``[*batch, 3] = [cos th, sin th, th_dot]`` (``th = 0``
@@ -79,7 +79,7 @@ class PendulumSwingUpExpert(TensorDictModuleBase):
         command_key: NestedKey = "expert_action",
         action_key: NestedKey = "action",
     ):
-        super().__init__()
+        super().__init__(observation_key=observation_key, command_key=command_key, action_key=action_key)
         self.energy_gain = check_positive("energy_gain", energy_gain)
         self.energy_target = float(energy_target)
         self.switch_cos = float(switch_cos)
@@ -87,11 +87,6 @@ class PendulumSwingUpExpert(TensorDictModuleBase):
             raise ValueError(f"switch_cos must be in [-1, 1), got {switch_cos!r}")
         self.kp, self.kd = float(kp), float(kd)
         self.max_torque = check_positive("max_torque", max_torque)
-        self.observation_key = observation_key
-        self.command_key = command_key
-        self.action_key = action_key
-        self.in_keys = [observation_key]
-        self.out_keys = [command_key, action_key]
 
     def torque(self, observation: torch.Tensor) -> torch.Tensor:
         """The saturated torque ``[*batch]`` for observations ``[*batch, 3]``."""
@@ -113,6 +108,3 @@ class PendulumSwingUpExpert(TensorDictModuleBase):
         tensordict.set(self.command_key, torque)
         tensordict.set(self.action_key, torque.clamp(-_PENDULUM_MAX_TORQUE, _PENDULUM_MAX_TORQUE))
         return tensordict
-
-    def reset(self) -> None:
-        """Forgets any internal state (a no-op: the expert is stateless)."""
