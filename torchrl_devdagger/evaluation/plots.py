@@ -29,17 +29,22 @@ __all__ = [
 _STATE_NAMES = ("x", "x_dot", "theta", "theta_dot")
 
 
-def _figure(ncols: int, nrows: int, size: tuple[float, float]):
+def _blank_figure(size: tuple[float, float], **options: Any):
+    """A matplotlib ``Figure`` on an Agg canvas (matplotlib imported here, so the package imports without it)."""
     try:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
     except ImportError as err:  # pragma: no cover - depends on the install
         raise ImportError(
-            "torchrl_devdagger.evaluation.plots needs matplotlib: pip install matplotlib "
-            "(or pip install torchrl-devdagger[recipes])."
+            "the evaluation figures need matplotlib: pip install matplotlib (or pip install torchrl-devdagger[recipes])."
         ) from err
-    fig = Figure(figsize=size, layout="constrained")
+    fig = Figure(figsize=size, **options)
     FigureCanvasAgg(fig)
+    return fig
+
+
+def _figure(ncols: int, nrows: int, size: tuple[float, float]):
+    fig = _blank_figure(size, layout="constrained")
     axes = fig.subplots(nrows, ncols, squeeze=False)
     return fig, axes
 

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from torchrl_devdagger.evaluation.metrics import normalized_score
-from torchrl_devdagger.evaluation.plots import _save
+from torchrl_devdagger.evaluation.plots import _blank_figure, _save
 
 __all__ = ["METRIC_LABELS", "plot_learning_curve", "plot_query_timeline"]
 
@@ -31,16 +31,7 @@ _REFERENCES = (("expert", "expert"), ("random", "random policy"))
 
 def _figure(nrows: int, size: tuple[float, float], **margins: float):
     """A figure of ``nrows`` stacked axes with fixed margins (no constrained layout: a third of the time)."""
-    try:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-    except ImportError as err:  # pragma: no cover - depends on the install
-        raise ImportError(
-            "torchrl_devdagger.evaluation.run_figures needs matplotlib: pip install matplotlib "
-            "(or pip install torchrl-devdagger[recipes])."
-        ) from err
-    fig = Figure(figsize=size)
-    FigureCanvasAgg(fig)
+    fig = _blank_figure(size)
     axes = fig.subplots(nrows, 1, squeeze=False)[:, 0]
     fig.subplots_adjust(**{"left": 0.11, "right": 0.97, "bottom": 0.09, "top": 0.93, "hspace": 0.35, **margins})
     return fig, axes
