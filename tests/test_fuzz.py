@@ -77,14 +77,16 @@ def _data_problems(X, x_problem, Y, y_problem) -> dict[str, tuple[str, ...]]:
     """What is wrong with ``set_data``/``extend``'s ``(X, Y)``: the drawn problems, and values the policy cannot hold
     (observations beyond its float32 storage, targets beyond what float64 can square)."""
     problems = {}
-    if x_problem is not None:
+    x_problem = tuple(x_problem or ())
+    if X.is_floating_point() and X.numel() and X.double().abs().max() > FLOAT32_MAX:
+        x_problem += ("overflow",)
+    if x_problem:
         problems["X"] = x_problem
-    elif X.is_floating_point() and X.numel() and X.double().abs().max() > FLOAT32_MAX:
-        problems["X"] = ("overflow",)
-    if y_problem is not None:
+    y_problem = tuple(y_problem or ())  # a misshapen Y may be too large as well: the policy may name either
+    if Y.numel() and Y.double().abs().max() > 1e150:
+        y_problem += ("magnitude",)
+    if y_problem:
         problems["Y"] = y_problem
-    elif Y.numel() and Y.double().abs().max() > 1e150:
-        problems["Y"] = ("magnitude",)
     return problems
 
 
