@@ -92,8 +92,8 @@ runpy.run_path(recipe, run_name="__main__")
 """
 
 
-def _killed_run(run_dir: Path, at_frames: int, phase: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-c", LAUNCHER, str(REPO / "recipes/devdagger/devdagger.py"), *SCRIPT_TINY, *OVERRIDES,
+def _killed_run(run_dir: Path, at_frames: int, phase: str, timeout: float = 300, overrides=OVERRIDES) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-c", LAUNCHER, str(REPO / "recipes/devdagger/devdagger.py"), *SCRIPT_TINY, *overrides,
            f"hydra.run.dir={run_dir}"]
     env = {**os.environ, "SDL_VIDEODRIVER": "dummy", "KILL_AT_FRAMES": str(at_frames), "KILL_PHASE": phase}
     return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout, env=env)
@@ -194,6 +194,35 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, reference, kill):
     resumed = run_script("devdagger", tmp_path / "unused", *OVERRIDES, f"resume={run_dir}")
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert_same_run(reference_dir, run_dir)
+
+
+# on workers, labels reach the novice at the end of each batch: the top 20 % of the stds, so that a run labels throughout
+WORKERS = [o for o in OVERRIDES if not o.startswith("gate.rate=")] + ["gate.rate=0.2", "collector.num_workers=2"]
+
+
+@pytest.mark.slow
+def test_a_killed_run_on_two_workers_resumes_from_new_episodes_with_no_label_lost(tmp_path):
+    run_dir = tmp_path / "killed"
+    killed = _killed_run(run_dir, 300, "after_save", overrides=WORKERS)
+    assert killed.returncode == -signal.SIGKILL, f"the run was not killed ({killed.returncode}): {killed.stderr[-3000:]}"
+    at = _frames_in(run_dir / "checkpoint")
+    saved = _dataset_rows(run_dir)
+    state = torch.load(run_dir / "checkpoint" / "checkpoint.pt", weights_only=True)
+    assert at >= 300 and len(state["workers"]) == 2 and len(saved) == state["result"]["expert_labels"] > 0
+
+    resumed = run_script("devdagger", tmp_path / "unused", *WORKERS, f"resume={run_dir}")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "from the next episode start, not bit-exactly" in resumed.stderr
+    results = json.loads((run_dir / "results.json").read_text())
+    assert results["resume_exact"] is False and results["train"]["frames"] == 600 and results["train"]["num_workers"] == 2
+    rows = _dataset_rows(run_dir)
+    steps = rows["collection_step"]
+    assert steps.unique().numel() == len(rows) == results["expert_labels"], "a label stored twice, or lost"
+    for key in ("collection_step", "observation", "label"):
+        assert torch.equal(rows[key][: len(saved)], saved[key]), f"a label of the checkpoint changed: {key}"
+    assert len(rows) > len(saved) and (steps[len(saved):] >= at).all(), "the resumed run labelled after the checkpoint"
+    gates = torch.load(run_dir / "checkpoint" / "checkpoint.pt", weights_only=True)["workers"]
+    assert [(w["gate"]["step"], w["gate"]["gate"]["count"]) for w in gates] == [(300, 300)] * 2, "each worker's quantile gate went on from the checkpoint"
 
 
 # ------------------------------------------------------------------ in process

@@ -28,6 +28,7 @@ from torchrl_devdagger.dagger import (
     load_checkpoint,
     make_collector,
     save_checkpoint,
+    worker_query_states,
 )
 from torchrl_devdagger.envs import make_cartpole_env
 from torchrl_devdagger.experts import PIDExpert
@@ -84,6 +85,27 @@ def _fleet_trainer(run_dir, total, *, resume=False):
     env.append_transform(EnvSnapshot())  # as the recipe does for any in-process env: it snapshots nothing here
     return make_trainer(env, GPLearner(cartpole_gp(capacity=600)), LabelledReplayBuffer(total), total_frames=total,
                         refit_every=30, run_dir=run_dir, resume=resume)
+
+
+def _pole_worker_env(seed: int):
+    """A worker's env (picklable: a module-level function under functools.partial)."""
+    return TransformedEnv(PoleEnv(seed=seed), ExpertQueryTransform(PIDExpert(), _gate()))
+
+
+def _worker_trainer(run_dir, total, *, resume=False, backend="multiprocessing"):
+    """Two collector workers (spawned processes), each with its own PoleEnv, gate and expert."""
+    torch.manual_seed(0)
+    resumes = int(load_checkpoint(run_dir)[0]["resumes"]) + 1 if resume else 0  # new env seeds, as the recipe gives
+    factories = [functools.partial(_pole_worker_env, seed=20 + w + 7919 * resumes) for w in range(2)]
+    return make_trainer(factories, GPLearner(cartpole_gp(capacity=600)), LabelledReplayBuffer(total), total_frames=total,
+                        refit_every=30, run_dir=run_dir, resume=resume, backend=backend)
+
+
+def _gate_steps(trainer) -> list[int]:
+    """The gate's step count on each worker (in-process: the transform's gate)."""
+    if trainer.in_process:
+        return [trainer.query.gate.step]
+    return [state["gate"]["step"] for state in worker_query_states(trainer.collector)]
 
 
 def _collect(trainer, stop_at=None, *, lose_last=False):
@@ -145,7 +167,8 @@ def _kill_and_resume(build, run_dir, total, kills, *, num_envs):
             trainer = build(run_dir, total, resume=True)
         assert trainer.resume_exact is False and trainer.resumes == n + 1
         assert trainer.frames == checkpoint.frames
-        assert trainer.query.gate.step == checkpoint.frames // num_envs, "the gate goes on where it was"
+        steps = _gate_steps(trainer)
+        assert steps == [checkpoint.frames // num_envs] * len(steps), "every gate goes on where it was"
     raise AssertionError("unreachable")
 
 
@@ -235,11 +258,47 @@ def test_a_gym_env_not_restored_before_its_collector_resumes_from_a_new_episode(
     assert trainer.frames == 120 and trainer.dataset[:]["collection_step"].unique().numel() == len(trainer.dataset)
 
 
-def test_a_checkpoint_of_a_run_on_workers_is_refused_naming_why(tmp_path):
+@pytest.mark.slow
+def test_a_run_on_two_workers_is_checkpointed_and_resumed_with_every_gate_where_it_was(tmp_path):
+    trainer = _kill_and_resume(_worker_trainer, tmp_path, 300, [150], num_envs=2)
+    assert not trainer.in_process and trainer.resumes == 1
+    _assert_finished(trainer, 300, 2)
+    state, _ = load_checkpoint(tmp_path)
+    assert state["num_workers"] == 2 and [w["gate"]["step"] for w in state["workers"]] == [150, 150]
+    assert [w["gate"]["gate"]["count"] for w in state["workers"]] == [150, 150], "the quantile histories went on"
+    assert all(w["expert"]["last_step"] >= 0 for w in state["workers"])  # the PID's state came back from each worker
+
+
+def test_a_worker_checkpoint_resumes_only_on_workers(tmp_path):
+    _collect(_pole_trainer(tmp_path, 120), 60)
+    state, _ = load_checkpoint(tmp_path)
+    save_checkpoint(tmp_path, {**state, "in_process": False, "num_workers": 2, "workers": [{"gate": {}, "expert": None}] * 2})
+    with pytest.raises(ValueError, match=r"written by a run on collector workers; this trainer's collector runs in-process"):
+        _pole_trainer(tmp_path, 120, resume=True)
+
+
+def test_a_checkpoint_of_a_run_on_workers_without_their_states_is_refused_naming_why(tmp_path):
     save_checkpoint(tmp_path, {"format": "torchrl-devdagger-checkpoint", "result": {"frames": 30, "expert_labels": 0},
                                "in_process": False, "num_workers": 2, "num_envs": 1})
-    with pytest.raises(ValueError, match=r"collector.num_workers > 1.*cannot read their state.*warming up again"):
+    with pytest.raises(ValueError, match=r"collector.num_workers > 1.*holds no state of the workers' gates.*warming up again"):
         RunCheckpoint(tmp_path)
+
+
+def test_the_query_transform_state_travels_with_the_env_state_dict():
+    env = _pole_worker_env(0)
+    env.rollout(10, cartpole_gp(), break_when_any_done=False)  # the novice's stds fill the quantile gate's history
+    gate = env.transform.gate
+    state = env.transform.state_dict()
+    other = _pole_worker_env(1)
+    assert other.transform.gate.step == 0
+    other.transform.load_state_dict(state)
+    assert other.transform.gate.step == gate.step == 10
+    history = gate.gate.history
+    assert torch.isfinite(history).sum() == 10 and torch.equal(other.transform.gate.gate.history.nan_to_num(-1), history.nan_to_num(-1))
+    other.transform.load_state_dict({})  # a state dict from before: the gate keeps its own state
+    assert other.transform.gate.step == 10
+    with pytest.raises(ValueError, match="not an ExpertQueryTransform state"):
+        other.transform.load_state_dict({"_extra_state": torch.zeros(3, dtype=torch.uint8)})
 
 
 def test_a_checkpoint_of_another_number_of_envs_is_refused(tmp_path):

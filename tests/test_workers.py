@@ -9,7 +9,7 @@ import torch
 
 from builders import QUICK, make_trainer, recipe_cfg, run_recipe
 from torchrl_devdagger.config import CollectorConfig, RecipeConfig, collection_batch
-from torchrl_devdagger.dagger import DAggerTrainer, LabelledReplayBuffer
+from torchrl_devdagger.dagger import DAggerTrainer, LabelledReplayBuffer, load_checkpoint, worker_query_states
 from torchrl_devdagger.factories import make_learner, make_training_env_fns, training_env_seeds
 
 PROTOCOL = {"name": "paper", "max_steps": 100, "eval_random_action_prob": 0.2, "eval_episodes": 2,
@@ -160,20 +160,41 @@ def test_ray_address_reaches_ray_init():
     assert CollectorConfig(num_workers=4).ray_init_config is None
 
 
-def test_resume_with_workers_is_refused(tmp_path):
-    with pytest.raises(ValueError, match="num_workers"):
-        run_recipe(recipe_cfg(*WORKER_RUN, base=QUICK, collector=dict(num_workers=2)), tmp_path, resume=True)
-
-
 @pytest.mark.slow
-def test_one_ray_worker_runs_checkpoints_and_refuses_resume(tmp_path):
+def test_one_ray_worker_runs_checkpoints_and_resumes_with_its_gate(tmp_path):
     ray = pytest.importorskip("ray")
+    cfg = RecipeConfig.from_dict({"protocol": PROTOCOL, "gate": GATE, "collector": {"num_workers": 1, "backend": "ray", "total_frames": 120},
+                                  "novice": {"kind": "gp", "features": "paper", "mean": "constant", "mirror": False}})
+
+    def build(resume: bool) -> DAggerTrainer:
+        torch.manual_seed(0)
+        learner = make_learner(cfg.novice, env=cfg.env, device="cpu", seed=0)
+        return make_trainer(make_training_env_fns(cfg, resumes=int(resume)), learner, LabelledReplayBuffer(120), total_frames=120,
+                            refit_every=30, run_dir=tmp_path, resume=resume, backend="ray",
+                            ray_init_config={"num_cpus": 1, "include_dashboard": False})
+
     try:
-        results = run_recipe(recipe_cfg(*WORKER_RUN, base=QUICK, collector=dict(num_workers=1, backend="ray")), tmp_path)
+        first = build(False)
+        for data in first.collector:
+            first.store(data)
+            if first.refit_due():
+                first.refit()
+                first.sync()
+                first.save()
+            if first.frames >= 60:
+                break
+        first.collector.shutdown()
+        saved = load_checkpoint(tmp_path)[0]
+        with pytest.warns(UserWarning, match="from the next episode start, not bit-exactly"):
+            second = build(True)
+        assert [w["gate"]["step"] for w in worker_query_states(second.collector)] == [saved["result"]["frames"]]
+        assert second.learner.module.n_data == first.learner.module.n_data > 0
+        second.train()
     finally:
         if ray.is_initialized():
             ray.shutdown()
-    assert results["train"]["backend"] == "ray" and results["train"]["num_envs"] == 1
-    assert (tmp_path / "checkpoint" / "checkpoint.pt").exists()  # saved without the (remote) env state
-    with pytest.raises(ValueError, match="collector.backend=ray"):
-        run_recipe(recipe_cfg(*WORKER_RUN, base=QUICK, collector=dict(num_workers=1, backend="ray")), tmp_path, resume=True)
+    state = load_checkpoint(tmp_path)[0]
+    assert not state["in_process"] and state["num_workers"] == 1 and state["workers"][0]["gate"]["step"] == 120
+    rows = second.dataset[:]
+    assert rows["collection_step"].unique().numel() == len(rows) == second.result.expert_labels
+    assert state["resume_exact"] is False and second.frames == 120

@@ -35,11 +35,13 @@ from torchrl_devdagger.dagger import (
     ExpertQueryTransform,
     FleetGate,
     GPLearner,
+    LabelBudgetGate,
     LabelledReplayBuffer,
     MLPLearner,
     NoviceLearner,
     WarmupGate,
     flip_width,
+    split_budget,
     make_gate as build_gate,
 )
 from torchrl_devdagger.envs import make_cartpole_env
@@ -74,9 +76,17 @@ EVAL_SEED_OFFSET = 1_000_000
 CALIBRATION_SEED_OFFSET = 2_000_000
 
 
-def training_env_seeds(seed: int, num_envs: int = 1) -> list[int]:
-    """The env seeds of a training run of seed ``seed``: ``[seed]`` alone, ``1000 * seed + i`` for N envs."""
-    return [int(seed)] if num_envs == 1 else [1000 * int(seed) + i for i in range(num_envs)]
+RESUME_SEED_STRIDE = 7919  # the env seeds of a run's r-th resume from an episode start: shifted by r strides
+
+
+def training_env_seeds(seed: int, num_envs: int = 1, resumes: int = 0) -> list[int]:
+    """The env seeds of a training run of seed ``seed``: ``[seed]`` alone, ``1000 * seed + i`` for N envs.
+
+    ``resumes``: the run's resumes from an episode start so far; each shifts the seeds by ``RESUME_SEED_STRIDE``,
+    so that the envs of a resumed run do not replay the initial states of the run's first episodes.
+    """
+    shift = RESUME_SEED_STRIDE * int(resumes)
+    return [int(seed) + shift] if num_envs == 1 else [1000 * int(seed) + i + shift for i in range(num_envs)]
 
 
 def eval_seeds(seed: int, episodes: int, offset: int = EVAL_SEED_OFFSET) -> list[int]:
@@ -107,8 +117,9 @@ def make_expert(cfg: ExpertConfig | Mapping | None = None, task: TaskConfig | Ma
     return RetryingExpert(expert, timeout_s=cfg.timeout_s, retries=cfg.retries)
 
 
-def make_gate(cfg: GateConfig | Mapping | None = None, *, seed: int = 0):
-    """The gate of the ``gate`` group: ``WarmupGate(FleetGate(gate, fleet_budget), warmup_steps)`` where those are set."""
+def make_gate(cfg: GateConfig | Mapping | None = None, *, seed: int = 0, label_budget: int | None = None):
+    """The gate of the ``gate`` group: ``LabelBudgetGate(WarmupGate(FleetGate(gate, fleet_budget), warmup_steps),
+    label_budget)`` where those are set (``label_budget``: ``collector.label_budget``, a worker's share on workers)."""
     cfg = gate_config(cfg)
     options = cfg.gate_kwargs()
     if cfg.name in ("beta_mixture", "random"):
@@ -116,7 +127,9 @@ def make_gate(cfg: GateConfig | Mapping | None = None, *, seed: int = 0):
     gate = build_gate(cfg.name, **options)
     if cfg.fleet_budget is not None:
         gate = FleetGate(gate, cfg.fleet_budget)
-    return WarmupGate(gate, cfg.warmup_steps) if cfg.warmup_steps > 0 else gate
+    if cfg.warmup_steps > 0:
+        gate = WarmupGate(gate, cfg.warmup_steps)
+    return LabelBudgetGate(gate, label_budget) if label_budget is not None else gate
 
 
 def make_feature(name: Any) -> FeatureScaling | None:
@@ -350,23 +363,28 @@ def make_training_env(
     return env
 
 
-def _worker_env(cfg: dict[str, Any], seeds: list[int], gate_seed: int) -> EnvBase:
+def _worker_env(cfg: dict[str, Any], seeds: list[int], gate_seed: int, label_budget: int | None = None) -> EnvBase:
     cfg = RecipeConfig.from_dict(cfg)
-    return make_training_env(cfg, make_expert(cfg.expert, cfg.task), make_gate(cfg.gate, seed=gate_seed), seeds=seeds)
+    gate = make_gate(cfg.gate, seed=gate_seed, label_budget=label_budget)
+    return make_training_env(cfg, make_expert(cfg.expert, cfg.task), gate, seeds=seeds)
 
 
-def make_training_env_fns(cfg: RecipeConfig) -> list[Callable[[], EnvBase]]:
+def make_training_env_fns(cfg: RecipeConfig, *, resumes: int = 0) -> list[Callable[[], EnvBase]]:
     """One picklable env factory per collector worker (``collector.num_workers``).
 
     Worker ``w`` builds :func:`make_training_env` with its own expert and gate over
-    ``collector.num_envs`` envs, seeded with its share of the seeds of a fleet of all the run's envs,
-    and a gate seed ``1000 * seed + w``.
+    ``collector.num_envs`` envs, seeded with its share of the seeds of a fleet of all the run's envs
+    (:func:`training_env_seeds`, ``resumes`` included), a gate seed ``1000 * seed + w``, and its share of
+    ``collector.label_budget`` (:func:`~torchrl_devdagger.dagger.split_budget`).
     """
     workers, per_worker = cfg.collector.num_workers, cfg.collector.num_envs
     plain = cfg.to_dict()
-    all_seeds = training_env_seeds(cfg.seed, workers * per_worker)
+    all_seeds = training_env_seeds(cfg.seed, workers * per_worker, resumes)
+    budget = cfg.collector.label_budget
+    budgets = split_budget(budget, workers) if budget is not None else [None] * workers
     return [
-        functools.partial(_worker_env, plain, seeds=all_seeds[w * per_worker:(w + 1) * per_worker], gate_seed=1000 * cfg.seed + w)
+        functools.partial(_worker_env, plain, seeds=all_seeds[w * per_worker:(w + 1) * per_worker], gate_seed=1000 * cfg.seed + w,
+                          label_budget=budgets[w])
         for w in range(workers)
     ]
 

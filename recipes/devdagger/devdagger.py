@@ -27,7 +27,6 @@ import torch
 
 from torchrl_devdagger.config import RecipeConfig
 from torchrl_devdagger.dagger import DAggerTrainer, EnvSnapshot, GPLearner, RunCheckpoint, check_gate_inputs, make_collector
-from torchrl_devdagger.dagger.trainer import WORKERS_RESUME_ERROR
 from torchrl_devdagger.evaluation import evaluate_policy, normalized_score, plot_learning_curve, plot_query_timeline
 from torchrl_devdagger.evaluation.curve import LearningCurve, curve_frames
 from torchrl_devdagger.evaluation.diagnostics import run_diagnostics
@@ -51,8 +50,6 @@ def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     """Trains a novice as ``cfg`` says (a :class:`RecipeConfig` or a mapping of its groups), evaluates it
     beside the expert and a random policy, and writes the results to ``run_dir``."""
     cfg = cfg if isinstance(cfg, RecipeConfig) else RecipeConfig.from_dict(cfg)
-    if cfg.resume and not cfg.collector.in_process:
-        raise ValueError(WORKERS_RESUME_ERROR)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     if cfg.threads is not None:
@@ -62,13 +59,17 @@ def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
 
     # ---- make the expert and gate (in the env), the novice, the dataset and the logger
     interface = probe(cfg.task, cfg.env)  # the task's label and action shapes, from one reset and one expert call
+    # a resume from an episode start (no env snapshot) gives the envs new seeds: no replay of the first episodes
+    resumes = int(checkpoint.state.get("resumes", 0)) + 1 if checkpoint is not None and not checkpoint.exact else 0
     if cfg.collector.in_process:
-        env = make_training_env(cfg, make_expert(cfg.expert, cfg.task), make_gate(cfg.gate, seed=cfg.seed), interface=interface)
+        seeds = training_env_seeds(cfg.seed, cfg.collector.num_envs, resumes)
+        gate = make_gate(cfg.gate, seed=cfg.seed, label_budget=cfg.collector.label_budget)
+        env = make_training_env(cfg, make_expert(cfg.expert, cfg.task), gate, seeds=seeds, interface=interface)
         env.append_transform(EnvSnapshot())  # what a checkpoint needs to resume exactly
         if checkpoint is not None:
             checkpoint.restore_env(env)  # the collector's first reset continues the killed run's episode
     else:
-        env = make_training_env_fns(cfg)  # one picklable factory per worker
+        env = make_training_env_fns(cfg, resumes=resumes)  # one picklable factory per worker
     learner = make_learner(cfg.novice, env=cfg.env, encoder=cfg.encoder, task=cfg.task, interface=interface,
                            device=cfg.device, seed=cfg.seed)
     if not cfg.collector.in_process:  # in-process, DAggerTrainer checks the env's gate itself
@@ -178,6 +179,7 @@ def _results(cfg: RecipeConfig, train, stats, seeds) -> dict[str, Any]:
         "protocol": cfg.protocol.name,
         "seed": cfg.seed,
         "expert_labels": train.expert_labels,
+        "label_budget": cfg.collector.label_budget,
         "forced_labels": train.forced_labels,
         "self_labels": train.self_labels,
         **{name: s.to_dict() for name, s in stats.items()},

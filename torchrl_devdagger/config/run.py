@@ -47,6 +47,9 @@ class CollectorConfig(ConfigBase):
         num_workers: > 1: TorchRL's multi-process collector, ``num_envs`` envs each.
         backend: ``multiprocessing`` or ``ray`` (TorchRL's Ray collector; ``pip install "torchrl-devdagger[ray]"``).
         ray_address: ``backend=ray``: ``null`` starts a local Ray instance; ``auto`` or ``ray://<head>:10001`` joins a cluster.
+        label_budget: the most expert labels the run may take, warm-up included (``null``: no cap); once spent, no
+            gate queries and the novice drives (:class:`~torchrl_devdagger.dagger.LabelBudgetGate`; on workers, split
+            over them). A gate that stops asking earlier uses fewer.
     """
 
     _group: ClassVar[str] = "collector"
@@ -59,9 +62,12 @@ class CollectorConfig(ConfigBase):
     num_workers: int = 1
     backend: str = "multiprocessing"
     ray_address: Optional[str] = None
+    label_budget: Optional[int] = None
 
     def validate(self) -> None:
         name = self.label
+        if self.label_budget is not None:
+            self.label_budget = check_int(name("label_budget"), self.label_budget, minimum=0)
         for field in ("total_frames", "refit_every"):
             value = getattr(self, field)
             if isinstance(value, str):

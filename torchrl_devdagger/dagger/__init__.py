@@ -1,6 +1,13 @@
 """The DAgger loop: expert-query transform, gates, aggregated dataset, novice learners, trainer."""
 from torchrl_devdagger.dagger.checkpoint import CheckpointError, can_snapshot, load_checkpoint, save_checkpoint
-from torchrl_devdagger.dagger.collectors import BACKENDS, make_collector, sync_policy
+from torchrl_devdagger.dagger.budget import LabelBudgetGate, split_budget
+from torchrl_devdagger.dagger.collectors import (
+    BACKENDS,
+    load_worker_query_states,
+    make_collector,
+    sync_policy,
+    worker_query_states,
+)
 from torchrl_devdagger.dagger.requirements import check_gate_inputs, ensure_step_counter, gate_input_keys, has_step_count
 from torchrl_devdagger.dagger.dataset import LABEL_MODES, WHEN_FULL, LabelledReplayBuffer, LowestStdWriter
 from torchrl_devdagger.dagger.gates import (
@@ -51,6 +58,10 @@ __all__ = [
     "WHEN_FULL",
     "make_collector",
     "sync_policy",
+    "LabelBudgetGate",
+    "split_budget",
+    "load_worker_query_states",
+    "worker_query_states",
     "GPLearner",
     "Gate",
     "GateDecision",

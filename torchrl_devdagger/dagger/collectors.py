@@ -12,9 +12,10 @@ from torchrl.envs import EnvBase
 
 from torchrl_devdagger._validation import check_choice, check_int
 from torchrl_devdagger.config.run import BACKENDS
+from torchrl_devdagger.dagger.query_transform import decode_query_state, encode_query_state
 from torchrl_devdagger.dagger.requirements import ensure_step_counter
 
-__all__ = ["BACKENDS", "ensure_step_counter", "make_collector", "sync_policy"]
+__all__ = ["BACKENDS", "ensure_step_counter", "load_worker_query_states", "make_collector", "sync_policy", "worker_query_states"]
 
 
 def _with_step_counter(factory: Callable[[], EnvBase]) -> EnvBase:
@@ -152,3 +153,63 @@ def sync_policy(collector: BaseCollector, policy: TensorDictModuleBase) -> None:
     if isinstance(collector, Collector):
         return
     collector.update_policy_weights_(policy)
+
+
+# ---------------------------------------------------------------- the gates and experts of the workers
+def _per_worker(state_dict) -> list[dict]:
+    """A collector's ``state_dict()`` as one collector state per worker (MultiSyncCollector: ``workerN`` entries;
+    RayCollector: a list)."""
+    if isinstance(state_dict, Mapping):
+        workers = sorted((k for k in state_dict if str(k).startswith("worker")), key=lambda k: int(str(k)[6:]))
+        return [state_dict[k] for k in workers]
+    return list(state_dict)
+
+
+def _query_keys(worker_state: Mapping) -> list[str]:
+    env_state = worker_state.get("env_state_dict", {})
+    return [k for k, v in env_state.items() if str(k).endswith("_extra_state") and decode_query_state(v) is not None]
+
+
+def worker_query_states(collector: BaseCollector) -> list[dict[str, Any]]:
+    """The state of each worker's :class:`~torchrl_devdagger.dagger.ExpertQueryTransform`: ``{"gate": ...,
+    "expert": ...}`` per worker, read through TorchRL's ``collector.state_dict()`` between two batches.
+
+    Raises:
+        ValueError: for an in-process collector (read ``query.gate.state_dict()`` there), or a worker whose env
+            has no ExpertQueryTransform (or more than one).
+    """
+    if isinstance(collector, Collector):
+        raise ValueError("worker_query_states: an in-process collector has no workers; read the transform's gate directly.")
+    states = []
+    for w, worker in enumerate(_per_worker(collector.state_dict())):
+        keys = _query_keys(worker)
+        if len(keys) != 1:
+            raise ValueError(
+                f"worker_query_states: worker {w}'s env state holds {len(keys)} ExpertQueryTransform states; each worker's "
+                "env must carry exactly one ExpertQueryTransform (append it in the env factory)."
+            )
+        states.append(decode_query_state(worker["env_state_dict"][keys[0]]))
+    return states
+
+
+def load_worker_query_states(collector: BaseCollector, states: Sequence[Mapping[str, Any]]) -> None:
+    """Gives each worker's :class:`~torchrl_devdagger.dagger.ExpertQueryTransform` the gate and expert state of
+    :func:`worker_query_states` (worker ``w`` gets ``states[w]``), through TorchRL's ``collector.load_state_dict``;
+    the rest of each worker's state (its env, policy and counters) is left as it is.
+
+    Raises:
+        ValueError: for another number of workers than of states.
+    """
+    current = collector.state_dict()
+    workers = _per_worker(current)
+    if len(workers) != len(states):
+        raise ValueError(
+            f"load_worker_query_states: the collector has {len(workers)} worker(s) but {len(states)} states were given "
+            "(a checkpoint resumes with as many workers as the run that wrote it: collector.num_workers)."
+        )
+    for worker, state in zip(workers, states):
+        keys = _query_keys(worker)
+        if len(keys) != 1:
+            raise ValueError("load_worker_query_states: each worker's env must carry exactly one ExpertQueryTransform.")
+        worker["env_state_dict"][keys[0]] = encode_query_state(dict(state))
+    collector.load_state_dict(current)

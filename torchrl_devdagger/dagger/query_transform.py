@@ -1,6 +1,7 @@
 """The expert-query transform: DAgger's decision rule inside the env, so inside TorchRL's collector."""
 from __future__ import annotations
 
+import io
 import warnings
 from collections.abc import Callable, Sequence
 
@@ -16,7 +17,7 @@ from torchrl_devdagger.dagger.gates import Gate
 from torchrl_devdagger.dagger.requirements import STEP_COUNT_KEY, has_step_count, missing_step_count_message
 from torchrl_devdagger.experts.reliable import ExpertUnavailableError
 
-__all__ = ["EXPERT_FAILURE_MODES", "ExpertQueryTransform"]
+__all__ = ["EXPERT_FAILURE_MODES", "ExpertQueryTransform", "decode_query_state", "encode_query_state"]
 
 # What ExpertQueryTransform does when the expert raises ExpertUnavailableError.
 EXPERT_FAILURE_MODES = ("stop", "raise")
@@ -56,6 +57,11 @@ class ExpertQueryTransform(Transform):
     :attr:`failed_error`. Set :attr:`failed_error` to ``None`` to query again.
     ``on_expert_failure="raise"`` propagates the error at once. Any other error of the expert
     always propagates.
+
+    The gate's and the expert's state (warm-up count, quantile history, random generator, the
+    PID's integral) travel with the transform's ``state_dict()`` as its extra state, so that
+    ``env.state_dict()`` and a TorchRL collector's ``state_dict()`` hold them, from collector
+    workers too; ``load_state_dict`` gives them back.
 
     On a batched env (a :class:`~torchrl.envs.SerialEnv` of N envs, the transform appended once
     over it) the gate sees the N envs of a step together, so a budget can be shared among them;
@@ -365,6 +371,32 @@ class ExpertQueryTransform(Transform):
         )
         return tensordict
 
+    # ---------------------------------------------------------------- state: the gate and the expert, the nn.Module way
+    def get_extra_state(self) -> torch.Tensor:
+        """The gate's and the expert's state (:meth:`Gate.state_dict`, the expert's ``state_dict_controller``) as
+        one uint8 tensor, so that ``env.state_dict()``, and a TorchRL collector's ``state_dict()`` from its
+        workers, carry it (see :func:`~torchrl_devdagger.dagger.worker_query_states`)."""
+        getter = getattr(self.expert, "state_dict_controller", None)
+        return encode_query_state({"gate": self.gate.state_dict(), "expert": getter() if getter is not None else None})
+
+    def set_extra_state(self, state) -> None:
+        decoded = decode_query_state(state)
+        if decoded is None:
+            raise ValueError(
+                "ExpertQueryTransform.load_state_dict: the extra state is not an ExpertQueryTransform state (the uint8 "
+                f"tensor get_extra_state() returns), got {getattr(state, 'dtype', type(state).__name__)}."
+            )
+        self.gate.load_state_dict(decoded["gate"])
+        if decoded["expert"] is not None and hasattr(self.expert, "load_controller_state"):
+            self.expert.load_controller_state(decoded["expert"])
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
+        key = prefix + "_extra_state"
+        absent = key not in state_dict
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)
+        if absent and key in missing_keys:  # a state dict from before the gate's state was in it: the gate keeps its own
+            missing_keys.remove(key)
+
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         record = tensordict.get(self._TEMP)
         next_tensordict.update(record)
@@ -401,6 +433,28 @@ class ExpertQueryTransform(Transform):
             if key not in observation_spec.keys():
                 observation_spec[key] = leaf
         return observation_spec
+
+
+_STATE_MAGIC = b"torchrl-devdagger-query-state/1\n"
+
+
+def encode_query_state(state: dict) -> torch.Tensor:
+    """``state`` (tensors, numbers, lists, dicts) as a uint8 tensor, tagged as an ExpertQueryTransform state."""
+    buffer = io.BytesIO()
+    buffer.write(_STATE_MAGIC)
+    torch.save(state, buffer)
+    return torch.frombuffer(bytearray(buffer.getvalue()), dtype=torch.uint8)
+
+
+def decode_query_state(value) -> dict | None:
+    """What :func:`encode_query_state` encoded (loaded with ``weights_only=True``: no code runs), or ``None`` for a
+    value that is not such a state."""
+    if not isinstance(value, torch.Tensor) or value.dtype != torch.uint8 or value.ndim != 1:
+        return None
+    raw = value.detach().cpu().numpy().tobytes()
+    if not raw.startswith(_STATE_MAGIC):
+        return None
+    return torch.load(io.BytesIO(raw[len(_STATE_MAGIC):]), weights_only=True)
 
 
 def _broadcastable(mask: torch.Tensor, ndim: int) -> torch.Tensor:

@@ -19,11 +19,12 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.collectors import BaseCollector, Collector
+from torchrl.envs import EnvBase
 
 from torchrl_devdagger._validation import check_int
 from torchrl_devdagger.dagger.checkpoint import _snapshot_refusal as snapshot_refusal
 from torchrl_devdagger.dagger.checkpoint import load_checkpoint, save_checkpoint
-from torchrl_devdagger.dagger.collectors import sync_policy
+from torchrl_devdagger.dagger.collectors import load_worker_query_states, sync_policy, worker_query_states
 from torchrl_devdagger.dagger.dataset import LabelledReplayBuffer
 from torchrl_devdagger.dagger.learners import NoviceLearner
 from torchrl_devdagger.dagger.query_transform import ExpertQueryTransform
@@ -44,13 +45,10 @@ __all__ = ["DAggerTrainer", "RunCheckpoint", "TrainResult", "WORKERS_RESUME_ERRO
 _FORMAT = "torchrl-devdagger-checkpoint"
 
 WORKERS_RESUME_ERROR = (
-    "resume is not supported for a run on collector workers (collector.num_workers > 1 or collector.backend=ray): the "
-    "envs, experts and gates live in the worker processes, and the checkpoint cannot read their state (a gate's warm-up "
-    "count, quantile history or random generator, an expert's controller), so a resumed run would restart every "
-    "worker's gate (warming up again, replaying its random draws) instead of continuing it. Rerun from scratch, or "
-    "collect in-process (collector.num_workers=1, collector.backend=multiprocessing; any env, a fleet of "
-    "collector.num_envs envs included) for resumable runs (the checkpoints of a run on workers still hold the "
-    "novice, the dataset and the results so far)."
+    "This checkpoint of a run on collector workers (collector.num_workers > 1 or collector.backend=ray) holds no "
+    "state of the workers' gates and experts (it was written by torchrl-devdagger before they were checkpointed): "
+    "a resume would restart every worker's gate (warming up again, replaying its random draws) instead of "
+    "continuing it. Rerun from scratch; the checkpoints of runs on workers now hold those states and resume."
 )
 
 # No longer raised by the library: runs over several envs (a SerialEnv fleet) resume from the next episode
@@ -76,21 +74,33 @@ class RunCheckpoint:
     build the collector for the remaining :attr:`frames`, and pass it to :class:`DAggerTrainer`
     (``checkpoint=``), which restores the rest.
 
-    Any in-process run resumes. A checkpoint that holds the env's runtime state (:attr:`exact`: a
-    single GymEnv with an :class:`EnvSnapshot`) continues the killed episode bit-exactly; any other
-    (a custom env, a SerialEnv fleet) resumes from the next episode start, with every label of the
-    checkpoint kept and none collected twice (the trainer's :attr:`DAggerTrainer.resume_exact` is then
-    ``False``).
+    Every run resumes. A checkpoint that holds the env's runtime state (:attr:`exact`: a single
+    in-process GymEnv with an :class:`EnvSnapshot`) continues the killed episode bit-exactly; any
+    other (a custom env, a SerialEnv fleet, the envs of collector workers) resumes from the next
+    episode start, with every label of the checkpoint kept and none collected twice (the trainer's
+    :attr:`DAggerTrainer.resume_exact` is then ``False``). A run on workers resumes with as many
+    workers, each given back its gate and expert state (:func:`~torchrl_devdagger.dagger.load_worker_query_states`).
 
     Raises:
-        ValueError: for a checkpoint of a run on collector workers (not resumable, see ``WORKERS_RESUME_ERROR``).
+        ValueError: for a checkpoint of a run on workers written before worker states were checkpointed
+            (see ``WORKERS_RESUME_ERROR``).
         CheckpointError: when no checkpoint can be read.
     """
 
     def __init__(self, run_dir: str | Path):
         self.state, self.path = load_checkpoint(run_dir)
-        if not self.state.get("in_process", True) or int(self.state.get("num_workers", 1)) != 1:
+        if self.on_workers and not self.state.get("workers"):
             raise ValueError(WORKERS_RESUME_ERROR)
+
+    @property
+    def on_workers(self) -> bool:
+        """Whether the run collected on workers (its envs, gates and experts in other processes)."""
+        return not self.state.get("in_process", True) or int(self.state.get("num_workers", 1)) != 1
+
+    @property
+    def num_workers(self) -> int:
+        """The run's collector workers (1 in-process)."""
+        return len(self.state["workers"]) if self.on_workers else 1
 
     @property
     def frames(self) -> int:
@@ -123,7 +133,7 @@ class RunCheckpoint:
         Raises:
             ValueError: for an exact checkpoint and an env without an :class:`EnvSnapshot`.
         """
-        snapshot = find_transform(env, EnvSnapshot)
+        snapshot = find_transform(env, EnvSnapshot) if isinstance(env, EnvBase) else None  # env factories: workers
         if not self.exact:
             if snapshot is not None:
                 snapshot.arm(None)
@@ -389,11 +399,13 @@ class DAggerTrainer:
     def save(self) -> None:
         """Writes the checkpoint of the run so far to ``run_dir/checkpoint/`` (the previous one kept)."""
         query = self.query if self.in_process else None
+        workers = None if self.in_process else worker_query_states(self.collector)  # each worker's gate and expert
         state = {
             "format": _FORMAT,
             "num_envs": self.num_envs,
             "in_process": self.in_process,
-            "num_workers": 1 if self.in_process else int(getattr(self.collector, "num_workers", 0) or 0),
+            "num_workers": 1 if self.in_process else len(workers),
+            "workers": workers,
             "result": self.result.to_dict(),
             "learner": self.learner.state_dict(),
             "gate": query.gate.state_dict() if query is not None else None,
@@ -417,8 +429,12 @@ class DAggerTrainer:
             self.dataset.dumps(path)
 
     def _restore(self, checkpoint: RunCheckpoint) -> None:
-        if not self.in_process:
-            raise ValueError(WORKERS_RESUME_ERROR)
+        if checkpoint.on_workers == self.in_process:
+            ran, runs = ("on collector workers", "in-process") if self.in_process else ("in-process", "on collector workers")
+            raise ValueError(
+                f"The checkpoint {checkpoint.path} was written by a run {ran}; this trainer's collector runs {runs}: "
+                "resume with the run's collector (collector.num_workers and collector.backend)."
+            )
         if checkpoint.num_envs != self.num_envs:
             raise ValueError(
                 f"The checkpoint {checkpoint.path} was written by a run over {checkpoint.num_envs} env(s); this "
@@ -432,9 +448,13 @@ class DAggerTrainer:
         self.resumes = int(state.get("resumes", 0)) + 1
         self.result = TrainResult.from_dict(state["result"])
         self.learner.load_state_dict(state["learner"])
-        self.query.gate.load_state_dict(state["gate"])
-        if state["expert"] is not None:
-            self.query.expert.load_controller_state(state["expert"])
+        if self.in_process:
+            self.query.gate.load_state_dict(state["gate"])
+            if state["expert"] is not None:
+                self.query.expert.load_controller_state(state["expert"])
+        else:  # each worker's gate and expert as they were, the restored novice on every worker
+            load_worker_query_states(self.collector, state["workers"])
+            sync_policy(self.collector, self.learner.policy)
         self._previous_executed = state["previous_executed"]
         self._labels_since_refit = int(state["labels_since_refit"])
         if self.result.expert_labels + self.result.self_labels > 0:
@@ -450,6 +470,8 @@ class DAggerTrainer:
 
     def _resumes_exactly(self, checkpoint: RunCheckpoint) -> tuple[bool, str]:
         """Whether the collector's env continues the checkpoint's episode (and why not)."""
+        if not self.in_process:
+            return False, "the envs live in collector workers, whose runtime state a checkpoint does not hold"
         snapshot = self._snapshot
         if not checkpoint.exact:
             refusal = snapshot_refusal(self.env)
