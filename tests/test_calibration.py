@@ -11,6 +11,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_devdagger.envs import make_cartpole_env
+from torchrl_devdagger.evaluation.calibration import capture_at, mistake_costs
 from torchrl_devdagger.evaluation import (
     auroc,
     calibration_report,
@@ -164,6 +165,11 @@ def test_calibration_report_state_gp(state_novice):
     assert report["n_near"] > 0 and report["n_far"] > 0
     assert 0.0 <= report["coverage_1sigma"] <= report["coverage_2sigma"] <= 1.0
     assert report["std"] == "scale"
+    assert report["mistakes"] == round((1 - report["action_agreement"]) * report["n"])
+    for key in ("capture_at_10", "capture_at_20", "capture_unweighted_at_20", "capture_decision_at_20"):
+        assert report[key] is not None and (math.isnan(report[key]) or 0.0 <= report[key] <= 1.0), key
+    if report["mistakes"]:
+        assert report["capture_at_10"] <= report["capture_at_20"]
     # train_states defaults to the policy's own (state) inputs; the TensorDict path agrees with predict
     assert calibration_report(policy, heldout)["auroc_far_near"] == pytest.approx(report["auroc_far_near"])
     via_td = calibration_report(policy, heldout, input_key=None)
@@ -211,3 +217,27 @@ def test_plots_write_pngs(tmp_path, state_novice):
     assert _is_png(out)
     xy, labels = project_2d(latents)
     assert xy.shape == (states.shape[0], 2) and labels[0].startswith("PC1")
+
+
+def test_capture_at_k_a_random_score_captures_k_and_an_oracle_all():
+    generator = torch.Generator().manual_seed(0)
+    cost = torch.rand(20000, generator=generator) * (torch.rand(20000, generator=generator) < 0.1)
+    random_score = torch.rand(20000, generator=generator)
+    assert capture_at(random_score, cost, 0.2) == pytest.approx(0.2, abs=0.02)
+    assert capture_at(cost, cost, 0.2) == 1.0  # the mistakes are 10% of the rows: the top 20% holds them all
+    assert math.isnan(capture_at(random_score, torch.zeros(20000), 0.2))
+    with pytest.raises(ValueError, match="k=0"):
+        capture_at(random_score, cost, 0)
+    with pytest.raises(ValueError, match="non-finite"):
+        capture_at(torch.tensor([math.nan, 1.0]), torch.ones(2), 0.5)
+
+
+def test_mistake_costs_weigh_a_wrong_action_by_what_it_costs():
+    weighted, unweighted = mistake_costs(torch.tensor([[0.2], [-0.1], [0.3]]), torch.tensor([[-0.5], [-2.0], [0.01]]))
+    assert weighted.tolist() == pytest.approx([0.5, 0.0, 0.0]) and unweighted.tolist() == [1.0, 0.0, 0.0]
+    loc = torch.tensor([[0.9, 0.1, 0.0], [0.2, 0.7, 0.1]])
+    target = torch.tensor([[0.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
+    weighted, unweighted = mistake_costs(loc, target, "argmax")
+    assert weighted.tolist() == [1.0, 0.0] and unweighted.tolist() == [1.0, 0.0]
+    weighted, unweighted = mistake_costs(torch.tensor([[0.0, 0.4], [0.0, 0.0]]), torch.zeros(2, 2), "identity")
+    assert weighted.tolist() == pytest.approx([0.2, 0.0]) and unweighted.tolist() == [1.0, 0.0]

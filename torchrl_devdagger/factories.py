@@ -117,13 +117,20 @@ def make_expert(cfg: ExpertConfig | Mapping | None = None, task: TaskConfig | Ma
     return RetryingExpert(expert, timeout_s=cfg.timeout_s, retries=cfg.retries)
 
 
-def make_gate(cfg: GateConfig | Mapping | None = None, *, seed: int = 0, label_budget: int | None = None):
+def make_gate(cfg: GateConfig | Mapping | None = None, *, seed: int = 0, label_budget: int | None = None,
+              action_mapping: str | None = None):
     """The gate of the ``gate`` group: ``LabelBudgetGate(WarmupGate(FleetGate(gate, fleet_budget), warmup_steps),
-    label_budget)`` where those are set (``label_budget``: ``collector.label_budget``, a worker's share on workers)."""
+    label_budget)`` where those are set (``label_budget``: ``collector.label_budget``, a worker's share on workers).
+    ``action_mapping``: the task's (:func:`probe`), for ``gate=decision`` with ``gate.mapping=null``."""
     cfg = gate_config(cfg)
     options = cfg.gate_kwargs()
     if cfg.name in ("beta_mixture", "random"):
         options["seed"] = seed
+    if cfg.name == "decision" and options["mapping"] is None:
+        if action_mapping is None:
+            raise ValueError("gate=decision with gate.mapping=null needs the task's action mapping: pass "
+                             "make_gate(..., action_mapping=probe(task).action_mapping), or set gate.mapping.")
+        options["mapping"] = action_mapping
     gate = build_gate(cfg.name, **options)
     if cfg.fleet_budget is not None:
         gate = FleetGate(gate, cfg.fleet_budget)
@@ -365,8 +372,9 @@ def make_training_env(
 
 def _worker_env(cfg: dict[str, Any], seeds: list[int], gate_seed: int, label_budget: int | None = None) -> EnvBase:
     cfg = RecipeConfig.from_dict(cfg)
-    gate = make_gate(cfg.gate, seed=gate_seed, label_budget=label_budget)
-    return make_training_env(cfg, make_expert(cfg.expert, cfg.task), gate, seeds=seeds)
+    interface = probe(cfg.task, cfg.env)
+    gate = make_gate(cfg.gate, seed=gate_seed, label_budget=label_budget, action_mapping=interface.action_mapping)
+    return make_training_env(cfg, make_expert(cfg.expert, cfg.task), gate, seeds=seeds, interface=interface)
 
 
 def make_training_env_fns(cfg: RecipeConfig, *, resumes: int = 0) -> list[Callable[[], EnvBase]]:

@@ -63,7 +63,8 @@ def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     resumes = int(checkpoint.state.get("resumes", 0)) + 1 if checkpoint is not None and not checkpoint.exact else 0
     if cfg.collector.in_process:
         seeds = training_env_seeds(cfg.seed, cfg.collector.num_envs, resumes)
-        gate = make_gate(cfg.gate, seed=cfg.seed, label_budget=cfg.collector.label_budget)
+        gate = make_gate(cfg.gate, seed=cfg.seed, label_budget=cfg.collector.label_budget,
+                         action_mapping=interface.action_mapping)
         env = make_training_env(cfg, make_expert(cfg.expert, cfg.task), gate, seeds=seeds, interface=interface)
         env.append_transform(EnvSnapshot())  # what a checkpoint needs to resume exactly
         if checkpoint is not None:
@@ -73,7 +74,8 @@ def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     learner = make_learner(cfg.novice, env=cfg.env, encoder=cfg.encoder, task=cfg.task, interface=interface,
                            device=cfg.device, seed=cfg.seed)
     if not cfg.collector.in_process:  # in-process, DAggerTrainer checks the env's gate itself
-        check_gate_inputs(make_gate(cfg.gate, seed=cfg.seed), learner.policy, novice=learner)
+        check_gate_inputs(make_gate(cfg.gate, seed=cfg.seed, action_mapping=interface.action_mapping), learner.policy,
+                          novice=learner)
     pairs_key = getattr(learner, "pairs_key", None)
     dataset = make_dataset(cfg.dataset, input_key=cfg.input_key, total_frames=cfg.total_frames,
                            extra_keys=(pairs_key,) if pairs_key is not None else (), learner=learner,

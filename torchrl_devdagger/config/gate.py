@@ -19,6 +19,7 @@ __all__ = [
     "BetaMixtureGateConfig",
     "AlwaysGateConfig",
     "NeverGateConfig",
+    "DecisionGateConfig",
     "gate_config",
 ]
 
@@ -167,6 +168,34 @@ class NeverGateConfig(GateConfig):
     name: str = "never"
 
 
+@dataclasses.dataclass
+class DecisionGateConfig(GateConfig):
+    """Decision-aware: query iff the posterior probability that the novice's action is wrong exceeds ``p``
+    (:class:`~torchrl_devdagger.dagger.DecisionGate`).
+
+    Attributes:
+        p: probability threshold in [0, 1).
+        mapping: how the outputs become the action (``discrete``, ``argmax``, ``identity``); ``null``: the task's.
+        std: ``latent`` (f's std, default) or ``predictive``.
+        tolerance: continuous actions: the action error that counts as wrong, in the label's units, > 0.
+    """
+
+    name: str = "decision"
+    p: float = 0.1
+    mapping: Optional[str] = None
+    std: str = "latent"
+    tolerance: float = 0.1
+
+    def validate(self) -> None:
+        super().validate()
+        self.p = check_probability(self.label("p"), self.p)
+        if self.p >= 1:
+            raise ValueError("gate.p=1 is not allowed: it must be in [0, 1) (gate=never never asks).")
+        self.mapping = check_choice(self.label("mapping"), self.mapping, ("discrete", "argmax", "identity", None))
+        self.std = check_choice(self.label("std"), self.std, GATE_STDS)
+        self.tolerance = check_positive(self.label("tolerance"), self.tolerance)
+
+
 _GATES: dict[str, type[GateConfig]] = {
     "uncertainty": UncertaintyGateConfig,
     "always": AlwaysGateConfig,
@@ -174,6 +203,7 @@ _GATES: dict[str, type[GateConfig]] = {
     "beta_mixture": BetaMixtureGateConfig,
     "random": RandomGateConfig,
     "quantile": QuantileGateConfig,
+    "decision": DecisionGateConfig,
 }
 #: The gates a recipe takes (``gate.name``).
 GATE_NAMES = tuple(_GATES)

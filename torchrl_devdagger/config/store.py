@@ -19,6 +19,7 @@ from torchrl_devdagger.config.gate import (
     AlwaysGateConfig,
     BetaMixtureGateConfig,
     NeverGateConfig,
+    DecisionGateConfig,
     QuantileGateConfig,
     RandomGateConfig,
     UncertaintyGateConfig,
@@ -43,6 +44,7 @@ SCHEMAS = {
     ("gate", "beta_mixture_schema"): BetaMixtureGateConfig,
     ("gate", "always_schema"): AlwaysGateConfig,
     ("gate", "never_schema"): NeverGateConfig,
+    ("gate", "decision_schema"): DecisionGateConfig,
     ("encoder", "encoder_schema"): EncoderConfig,
     ("logger", "logger_schema"): LoggerConfig,
 }

@@ -1,6 +1,7 @@
 """The DAgger loop: expert-query transform, gates, aggregated dataset, novice learners, trainer."""
 from torchrl_devdagger.dagger.checkpoint import CheckpointError, can_snapshot, load_checkpoint, save_checkpoint
 from torchrl_devdagger.dagger.budget import LabelBudgetGate, split_budget
+from torchrl_devdagger.dagger.decision_gate import DecisionGate, wrong_action_probability
 from torchrl_devdagger.dagger.collectors import (
     BACKENDS,
     load_worker_query_states,
@@ -10,8 +11,8 @@ from torchrl_devdagger.dagger.collectors import (
 )
 from torchrl_devdagger.dagger.requirements import check_gate_inputs, ensure_step_counter, gate_input_keys, has_step_count
 from torchrl_devdagger.dagger.dataset import LABEL_MODES, WHEN_FULL, LabelledReplayBuffer, LowestStdWriter
+from torchrl_devdagger.dagger.gate_registry import GATES, make_gate
 from torchrl_devdagger.dagger.gates import (
-    GATES,
     AlwaysQuery,
     BetaMixtureGate,
     FleetGate,
@@ -22,7 +23,6 @@ from torchrl_devdagger.dagger.gates import (
     RandomGate,
     UncertaintyGate,
     WarmupGate,
-    make_gate,
 )
 from torchrl_devdagger.dagger.learners import (
     TRAIN_FEATURE_SCHEDULES,
@@ -59,6 +59,8 @@ __all__ = [
     "make_collector",
     "sync_policy",
     "LabelBudgetGate",
+    "DecisionGate",
+    "wrong_action_probability",
     "split_budget",
     "load_worker_query_states",
     "worker_query_states",

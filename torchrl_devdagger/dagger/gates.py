@@ -34,8 +34,6 @@ __all__ = [
     "RandomGate",
     "UncertaintyGate",
     "WarmupGate",
-    "GATES",
-    "make_gate",
 ]
 
 
@@ -534,22 +532,3 @@ class FleetGate(Gate):
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.gate.load_state_dict(state)
-
-
-GATES = {
-    "uncertainty": UncertaintyGate,
-    "always": AlwaysQuery,
-    "never": NeverQuery,
-    "beta_mixture": BetaMixtureGate,
-    "random": RandomGate,
-    "quantile": QuantileGate,
-}
-
-
-def make_gate(name: str, **kwargs: Any) -> Gate:
-    """Builds a gate by name: ``uncertainty``, ``always``, ``never``, ``beta_mixture``, ``random``, ``quantile``."""
-    cls = GATES[check_choice("gate.name", name, GATES)]
-    try:
-        return cls(**kwargs)
-    except TypeError as err:
-        raise ValueError(f"gate.name={name!r} does not take these options {sorted(kwargs)}: {err}") from None

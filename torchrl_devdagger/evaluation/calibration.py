@@ -20,6 +20,8 @@ from torchrl_devdagger._validation import check_choice, check_int
 
 __all__ = [
     "auroc",
+    "capture_at",
+    "mistake_costs",
     "calibration_report",
     "coverage",
     "format_calibration",
@@ -139,6 +141,54 @@ def coverage(error: torch.Tensor, std: torch.Tensor, k: float = 1.0) -> float:
     return float((e.abs() <= k * s).to(torch.float64).mean())
 
 
+def capture_at(score: torch.Tensor, cost: torch.Tensor, k: float) -> float:
+    """The share of the total ``cost`` that falls in the top ``k`` fraction of ``score``: the ``ceil(k * n)`` rows of
+    highest score (ties: the lower index first). A score that knows nothing captures about ``k``; ``nan`` when
+    the total cost is 0 (no mistakes).
+
+    Examples:
+        >>> capture_at(torch.tensor([0.9, 0.1, 0.5, 0.2]), torch.tensor([3.0, 0.0, 1.0, 0.0]), 0.25)
+        0.75
+    """
+    s = _as_finite("capture_at(score)", torch.as_tensor(score).reshape(-1), ndim=1)
+    c = _as_finite("capture_at(cost)", torch.as_tensor(cost).reshape(-1), ndim=1)
+    if s.shape != c.shape or s.numel() == 0:
+        raise ValueError(f"capture_at: score has {s.numel()} values and cost {c.numel()}; pass equally long, non-empty inputs.")
+    if not 0 < float(k) <= 1:
+        raise ValueError(f"capture_at: k={k!r} is not a fraction in (0, 1].")
+    total = float(c.sum())
+    if total <= 0:
+        return float("nan")
+    top = torch.sort(-s, stable=True).indices[: math.ceil(float(k) * s.numel())]
+    return float(c[top].sum()) / total
+
+
+def mistake_costs(loc: torch.Tensor, target: torch.Tensor, mapping: str = "discrete",
+                  tolerance: float = 0.1) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(weighted, unweighted)`` cost of the novice's action on each row ``[N]``, from its mean ``loc`` and the
+    expert's label ``target`` (``[N, m]``):
+
+    - ``discrete`` (action = sign): a wrong sign costs ``|target|``, how strongly the expert preferred its action;
+    - ``argmax``: a wrong argmax costs the expert's preference for its action over the novice's
+      (``target[expert's] - target[novice's]``: 1 for one-hot labels);
+    - ``identity`` (continuous): ``|loc - target|`` (mean over dims); unweighted: 1 where it exceeds ``tolerance``.
+
+    ``unweighted`` is 1 for a mistake, 0 otherwise.
+    """
+    mapping = check_choice("mapping", mapping, ("discrete", "argmax", "identity"))
+    loc, target = torch.as_tensor(loc, dtype=torch.float64), torch.as_tensor(target, dtype=torch.float64)
+    if mapping == "discrete":
+        wrong = (loc[:, 0] > 0) != (target[:, 0] > 0)
+        return wrong * target[:, 0].abs(), wrong.to(torch.float64)
+    if mapping == "argmax":
+        mine, theirs = loc.argmax(-1, keepdim=True), target.argmax(-1, keepdim=True)
+        wrong = (mine != theirs).reshape(-1)
+        preference = (target.gather(-1, theirs) - target.gather(-1, mine)).reshape(-1)
+        return wrong * preference, wrong.to(torch.float64)
+    error = (loc - target).abs().mean(-1)
+    return error, (error > tolerance).to(torch.float64)
+
+
 def scaled_state_features(states: torch.Tensor, indices: Sequence[int] = (2, 3), scales: Sequence[float] = (100.0, 10.0)) -> torch.Tensor:
     """``states[..., indices] * scales`` in float64: the ground-truth space distances are measured in.
 
@@ -211,6 +261,7 @@ def calibration_report(
     state_scales: Sequence[float] = (100.0, 10.0),
     far_fraction: float = 1 / 3,
     batch_size: int = 1024,
+    action_mapping: str = "discrete",
 ) -> dict[str, Any]:
     """Calibration figures of a novice's uncertainty on held-out, expert-labelled states.
 
@@ -232,6 +283,12 @@ def calibration_report(
     * ``spearman_std_distance``: Spearman correlation of std and nearest-neighbour distance;
     * ``coverage_1sigma``, ``coverage_2sigma``: fraction of rows with ``|error| <= k * std``;
       a calibrated Gaussian gives 0.683 and 0.954 (``ideal_coverage_1sigma`` and ``_2sigma``);
+    * ``capture_at_10``, ``capture_at_20``: the share of the novice's mistake cost (:func:`mistake_costs` for
+      ``action_mapping``) in the 10% and 20% of rows of largest std (:func:`capture_at`: a gate's score that
+      knows nothing captures about 0.1 and 0.2); ``capture_unweighted_at_20``: the same for the count of
+      mistakes; ``capture_decision_at_20``: the weighted capture of the decision gate's score (the probability
+      that the action is wrong, :func:`~torchrl_devdagger.dagger.wrong_action_probability`, from ``loc`` and the
+      std); ``mistakes``: the rows where the novice's action is wrong;
     * ``n``, ``mean_abs_error``, ``mean_std``, ``action_agreement`` (fraction of rows where the
       novice's mean has the sign of the expert's command, i.e. the same discrete action), the
       thresholds ``near_threshold`` / ``far_threshold``, the class sizes ``n_near`` / ``n_far``,
@@ -258,6 +315,7 @@ def calibration_report(
         state_scales: their scales.
         far_fraction: fraction of rows in each of the near and far classes, in ``(0, 0.5]``.
         batch_size: rows per policy call.
+        action_mapping: how the outputs become the action (``discrete``, ``argmax``, ``identity``), for the mistakes.
 
     Returns:
         a dict of the figures above (floats, ints, and the settings).
@@ -323,7 +381,20 @@ def calibration_report(
     else:
         auc = float("nan")
     flat_sd, flat_err = sd.reshape(-1), error.reshape(-1)
+    from torchrl_devdagger.dagger.decision_gate import wrong_action_probability  # the decision gate's own score
+
+    weighted, unweighted = mistake_costs(loc, target, action_mapping)
+    score = sd.amax(-1)
+    decision = wrong_action_probability(loc, sd, action_mapping)
+    captures = {
+        "capture_at_10": capture_at(score, weighted, 0.1),
+        "capture_at_20": capture_at(score, weighted, 0.2),
+        "capture_unweighted_at_20": capture_at(score, unweighted, 0.2),
+        "capture_decision_at_20": capture_at(decision, weighted, 0.2),
+        "mistakes": int(unweighted.sum()),
+    }
     return {
+        **captures,
         "n": n,
         "std": std,
         "mean_abs_error": float(flat_err.mean()),

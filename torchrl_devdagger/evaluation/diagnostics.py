@@ -60,7 +60,8 @@ def run_diagnostics(cfg: RecipeConfig, learner, dataset, run_dir: str | Path, in
     else:
         indices, scales = FEATURES[features] if isinstance(features, str) else (features["indices"], features["scales"])
         distance_in = {"state_features": list(indices), "state_scales": list(scales)}
-    options = dict(train_states=train_states, input_key=input_key, state_key=state_key, **distance_in)
+    options = dict(train_states=train_states, input_key=input_key, state_key=state_key, action_mapping=interface.action_mapping,
+                   **distance_in)
     report = calibration_report(gp, heldout, std=gate_std, **options)
     if gate_std != "scale":  # the latent std leaves the noise out: it cannot cover the labels
         predictive = calibration_report(gp, heldout, std="scale", **options)

@@ -1,0 +1,28 @@
+# The label-efficiency benchmark: task score against expert labels, per way of choosing what to label, at equal
+# hard budgets (collector.label_budget). `python recipes/label_efficiency/label_efficiency.py` runs it; every field
+# below is a hydra override, e.g.
+#   python recipes/label_efficiency/label_efficiency.py tasks=[cartpole] seeds=3
+#   python recipes/label_efficiency/label_efficiency.py quick=true out=outputs/label_efficiency_quick   # smoke run
+tasks: [cartpole]          # task configs (recipes/conf/task); cartpole runs the paper protocol
+arms: [uncertainty, decision, random, quantile, bc, dagger]   # utils.ARMS
+budgets:                   # expert labels per run, per task: from far below the expert to at it
+  cartpole: [2, 4, 8, 16]
+  pendulum_swingup: [25, 50, 100, 200]
+  mountain_car: [25, 50, 100, 200]
+  lunar_lander: [50, 100, 200, 400]
+warmup_fraction: 0.25      # the gated arms' warm-up: this share of the budget (rounded down), the same for each
+seeds: 5                   # training seeds per cell; paired: every arm and budget uses the same seeds
+first_seed: 0
+target: 0.9                # the normalized score whose label cost is reported
+workers: 2                 # parallel runs (processes), `threads` cores each
+threads: 1
+quick: false               # true: 2 budgets, 1 seed, 120 steps, 2 evaluation episodes: checks the pipeline, not the method
+figures: true
+out: outputs/label_efficiency   # label_efficiency.{csv,md,json}, figures/<task>.png, runs/<task>/<arm>/b<K>/seed<s>/
+
+hydra:
+  run:
+    dir: ${out}
+  output_subdir: null
+  job:
+    chdir: false

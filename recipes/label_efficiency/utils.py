@@ -1,0 +1,285 @@
+"""The label-efficiency benchmark's parts: its jobs (one recipe run per task, arm, budget and seed), the per-run
+table, the summaries (score per budget, area under score against log2 labels, labels to a target, paired
+differences against the random arm) and the figures."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import random as _random
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from jobs import Job
+
+from torchrl_devdagger.config.env import PROTOCOLS
+
+from torchrl_devdagger.evaluation import mean_ci95
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+
+#: arm -> (recipe, overrides); the gated arms get the same warm-up and, for random and quantile, the rate that
+#: spends the budget over the run. Every arm runs under ``collector.label_budget=K``.
+ARMS = {
+    "uncertainty": ("devdagger", ("gate=uncertainty",)),
+    "decision": ("devdagger", ("gate=decision",)),
+    "random": ("devdagger", ("gate=random",)),
+    "quantile": ("devdagger", ("gate=quantile",)),
+    "bc": ("bc", ()),
+    "dagger": ("dagger", ()),
+}
+GATED = ("uncertainty", "decision", "random", "quantile")
+RATED = ("random", "quantile")
+QUICK = ("protocol.eval_episodes=2", "diagnostics.episodes=0", "evaluation.curve_points=[]", "evaluation.figures=false")
+
+
+def _int(cfg: Mapping[str, Any], field: str, minimum: int) -> int:
+    value = cfg.get(field)
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{field}={value!r} is not allowed: an integer >= {minimum}.")
+    return value
+
+
+def check_config(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """The benchmark config, checked before any run; quick mode applied."""
+    tasks = list(cfg.get("tasks") or [])
+    known = sorted(p.stem for p in (CONF / "task").glob("*.yaml") if p.stem != "custom")
+    for task in tasks:
+        if task not in known:
+            raise ValueError(f"tasks: {task!r} is not a shipped task; choose from {known}.")
+    arms = list(cfg.get("arms") or [])
+    for arm in arms:
+        if arm not in ARMS:
+            raise ValueError(f"arms: {arm!r} is not an arm; choose from {list(ARMS)}.")
+    if "random" not in arms:
+        raise ValueError("arms: the random arm is the benchmark's reference; keep it in `arms`.")
+    budgets = dict(cfg.get("budgets") or {})
+    for task in tasks:
+        values = budgets.get(task)
+        if not values or any(isinstance(b, bool) or not isinstance(b, int) or b < 1 for b in values):
+            raise ValueError(f"budgets.{task}={values!r} is not allowed: a list of label budgets, integers >= 1.")
+        budgets[task] = sorted(set(values))
+    fraction = float(cfg.get("warmup_fraction", 0.25))
+    if not 0 <= fraction < 1:
+        raise ValueError(f"warmup_fraction={fraction!r} is not allowed: a fraction in [0, 1).")
+    out = {
+        "tasks": tasks, "arms": arms, "budgets": budgets, "warmup_fraction": fraction,
+        "seeds": _int(cfg, "seeds", 1), "first_seed": _int(cfg, "first_seed", 0),
+        "workers": _int(cfg, "workers", 1), "threads": _int(cfg, "threads", 1),
+        "target": float(cfg.get("target", 0.9)), "quick": bool(cfg.get("quick", False)),
+        "figures": bool(cfg.get("figures", True)), "out": Path(str(cfg.get("out", "outputs/label_efficiency"))),
+    }
+    if out["quick"]:
+        out["seeds"] = 1
+        out["budgets"] = {t: b[:2] for t, b in budgets.items() if t in tasks}
+    return out
+
+
+def total_frames(task: str, quick: bool) -> int:
+    """Collection steps of a run of ``task``: its protocol preset's ``train_frames`` (the ``protocol`` override in
+    the task's defaults; cart-pole: the paper protocol)."""
+    if quick:
+        return 120
+    import yaml
+
+    preset = "paper"
+    for entry in yaml.safe_load((CONF / "task" / f"{task}.yaml").read_text()).get("defaults", []):
+        if isinstance(entry, dict):
+            preset = next((v for k, v in entry.items() if "protocol" in k), preset)
+    return PROTOCOLS[preset].train_frames
+
+
+def task_overrides(task: str) -> tuple[str, ...]:
+    return (f"task={task}", "protocol=paper") if task in ("cartpole", "continuous_cartpole") else (f"task={task}",)
+
+
+def arm_overrides(arm: str, budget: int, frames: int, warmup_fraction: float) -> tuple[str, ...]:
+    """The hydra overrides of one arm at budget ``budget``."""
+    recipe, overrides = ARMS[arm]
+    overrides = (*overrides, f"collector.label_budget={budget}")
+    if arm in GATED:
+        warmup = int(budget * warmup_fraction)
+        overrides += (f"gate.warmup_steps={warmup}",)
+        if arm in RATED:
+            overrides += (f"gate.rate={min(1.0, (budget - warmup) / max(frames - warmup, 1)):.6g}",)
+    if arm == "bc":
+        overrides += (f"protocol.bc_demo_steps={budget}",)
+    return overrides
+
+
+def make_jobs(cfg: Mapping[str, Any]) -> list[Job]:
+    """One job per (task, arm, budget, seed), under ``out/runs/<task>/<arm>/b<budget>/seed<s>``."""
+    jobs = []
+    for task in cfg["tasks"]:
+        frames = total_frames(task, cfg["quick"])
+        base = (*task_overrides(task), *(QUICK + (f"collector.total_frames={frames}",) if cfg["quick"] else ()))
+        for arm in cfg["arms"]:
+            recipe = ARMS[arm][0]
+            for budget in cfg["budgets"][task]:
+                overrides = (*base, *arm_overrides(arm, budget, frames, cfg["warmup_fraction"]))
+                if recipe == "bc" and cfg["quick"]:
+                    overrides = tuple(o for o in overrides if not o.startswith("collector.total_frames="))
+                for seed in range(cfg["first_seed"], cfg["first_seed"] + cfg["seeds"]):
+                    run_dir = cfg["out"] / "runs" / task / arm / f"b{budget}" / f"seed{seed}"
+                    jobs.append(Job(key=f"{task}/{arm}/b{budget}/seed{seed}", group=f"{task}/{arm}/b{budget}", seed=seed,
+                                    run_dir=str(run_dir), recipe=recipe, overrides=overrides,
+                                    cost=2.0 if task == "lunar_lander" else 1.0))
+    return jobs
+
+
+# ---------------------------------------------------------------- per-run rows
+def run_row(job: Job, results: Mapping[str, Any]) -> dict[str, Any]:
+    task, arm, budget, _ = job.key.split("/")
+    metric = results.get("metric", "return")
+    novice = results["novice"]
+    return {
+        "task": task, "arm": arm, "budget": int(budget[1:]), "seed": job.seed,
+        "expert_labels": int(results["expert_labels"]), "metric": metric,
+        "value": novice.get("mean_return", novice.get("mean_balanced_duration")),
+        "normalized_score": results.get("normalized_score"),
+        "success_rate": novice.get("success_rate"), "commit": results.get("commit"),
+        "wall_seconds": results.get("train", {}).get("wall_seconds"),
+    }
+
+
+def write_csv(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
+    columns = ["task", "arm", "budget", "seed", "expert_labels", "metric", "value", "normalized_score", "success_rate",
+               "commit", "wall_seconds"]
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns)
+        writer.writeheader()
+        for row in sorted(rows, key=lambda r: (r["task"], r["arm"], r["budget"], r["seed"])):
+            writer.writerow({c: row.get(c) for c in columns})
+
+
+# ---------------------------------------------------------------- summaries
+def area(budgets: Sequence[float], scores: Sequence[float]) -> float:
+    """The mean normalized score over log2(labels): the trapezoid area under score against log2(budget), divided by
+    the log2 span (a score of 1 at every budget gives 1). One budget: its score."""
+    xs = [math.log2(b) for b in budgets]
+    if len(xs) == 1:
+        return float(scores[0])
+    total = sum((xs[i + 1] - xs[i]) * (scores[i] + scores[i + 1]) / 2 for i in range(len(xs) - 1))
+    return total / (xs[-1] - xs[0])
+
+
+def labels_to_reach(budgets: Sequence[float], scores: Sequence[float], target: float) -> float | None:
+    """The labels at which the mean score first reaches ``target`` (interpolated in log2 labels); None if never."""
+    for i, (b, s) in enumerate(zip(budgets, scores)):
+        if s >= target:
+            if i == 0:
+                return float(b)
+            b0, s0 = budgets[i - 1], scores[i - 1]
+            x0, x1 = math.log2(b0), math.log2(b)
+            return float(2 ** (x0 + (target - s0) / (s - s0) * (x1 - x0)))
+    return None
+
+
+def bootstrap_ci(values: Sequence[float], draws: int = 4000, seed: int = 0) -> tuple[float, float]:
+    """A percentile bootstrap 95% interval of the mean of ``values`` (seeded)."""
+    rng = _random.Random(seed)
+    n = len(values)
+    means = sorted(sum(rng.choice(values) for _ in range(n)) / n for _ in range(draws))
+    return means[int(0.025 * draws)], means[min(draws - 1, int(0.975 * draws))]
+
+
+def summarize(rows: Sequence[Mapping[str, Any]], cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """Per task and arm: the mean score (95% interval) and labels used per budget, the area, the labels to the
+    target; per arm against random: the paired (by seed) area difference with a bootstrap 95% interval."""
+    summary: dict[str, Any] = {}
+    for task in cfg["tasks"]:
+        budgets = cfg["budgets"][task]
+        per: dict[str, Any] = {}
+        seed_areas: dict[str, dict[int, float]] = {}
+        for arm in cfg["arms"]:
+            cells = {}
+            by_seed: dict[int, list[float]] = {}
+            for budget in budgets:
+                scores = [r for r in rows if r["task"] == task and r["arm"] == arm and r["budget"] == budget
+                          and r["normalized_score"] is not None]
+                if not scores:
+                    continue
+                mean, half = mean_ci95([r["normalized_score"] for r in scores])
+                cells[budget] = {"score": mean, "ci95": half, "labels": sum(r["expert_labels"] for r in scores) / len(scores),
+                                 "seeds": len(scores)}
+                for r in scores:
+                    by_seed.setdefault(r["seed"], []).append((budget, r["normalized_score"]))
+            complete = {s: v for s, v in by_seed.items() if len(v) == len(budgets)}
+            seed_areas[arm] = {s: area([b for b, _ in sorted(v)], [x for _, x in sorted(v)]) for s, v in complete.items()}
+            means = [cells[b]["score"] for b in budgets if b in cells]
+            per[arm] = {
+                "budgets": cells,
+                "area": area([b for b in budgets if b in cells], means) if means else None,
+                "labels_to_target": labels_to_reach([b for b in budgets if b in cells], means, cfg["target"]) if means else None,
+            }
+        reference = seed_areas.get("random", {})
+        for arm in cfg["arms"]:
+            if arm == "random":
+                continue
+            paired = [seed_areas[arm][s] - reference[s] for s in seed_areas.get(arm, {}) if s in reference]
+            if paired:
+                low, high = bootstrap_ci(paired)
+                per[arm]["area_vs_random"] = {"mean": sum(paired) / len(paired), "ci95": [low, high], "seeds": len(paired)}
+        summary[task] = per
+    return summary
+
+
+def _f(value: float | None, digits: int = 2) -> str:
+    return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
+
+
+def format_markdown(summary: Mapping[str, Any], cfg: Mapping[str, Any], header: str) -> str:
+    lines = [header, ""]
+    for task, per in summary.items():
+        budgets = cfg["budgets"][task]
+        lines += [f"## {task}", "", "Normalized score (mean over seeds +- 95% interval) at each label budget; labels used "
+                  "in parentheses; area: mean score over log2(labels); vs random: paired area difference [bootstrap 95%].", "",
+                  "| arm | " + " | ".join(f"K={b}" for b in budgets) + f" | area | labels to {cfg['target']:g} | vs random |",
+                  "|---|" + "---|" * (len(budgets) + 3)]
+        for arm, s in per.items():
+            cells = [f"{_f(s['budgets'][b]['score'])} +- {_f(s['budgets'][b]['ci95'])} ({s['budgets'][b]['labels']:.0f})"
+                     if b in s["budgets"] else "-" for b in budgets]
+            versus = s.get("area_vs_random")
+            vs = "(reference)" if arm == "random" else (
+                f"{versus['mean']:+.3f} [{versus['ci95'][0]:+.3f}, {versus['ci95'][1]:+.3f}]" if versus else "-")
+            reach = s["labels_to_target"]
+            lines.append(f"| {arm} | " + " | ".join(cells) + f" | {_f(s['area'], 3)} | "
+                         f"{'not reached' if reach is None else f'{reach:.0f}'} | {vs} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_json(summary: Mapping[str, Any], cfg: Mapping[str, Any], path: Path, extra: Mapping[str, Any]) -> None:
+    plain = {**extra, "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in cfg.items()}, "summary": summary}
+    path.write_text(json.dumps(plain, indent=2, default=str))
+
+
+def make_figures(summary: Mapping[str, Any], cfg: Mapping[str, Any], folder: Path) -> list[Path]:
+    """One figure per task: normalized score against expert labels (log scale), a line and a 95% band per arm."""
+    from torchrl_devdagger.evaluation.plots import _figure, _save
+
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for task, per in summary.items():
+        fig, axes = _figure(1, 1, (6.0, 4.0))
+        ax = axes[0][0]
+        for arm, s in per.items():
+            cells = [s["budgets"][b] for b in cfg["budgets"][task] if b in s["budgets"]]
+            if not cells:
+                continue
+            x = [c["labels"] for c in cells]
+            y = [c["score"] for c in cells]
+            half = [0.0 if math.isnan(c["ci95"]) else c["ci95"] for c in cells]
+            line, = ax.plot(x, y, marker="o", label=arm, linestyle="--" if arm == "random" else "-")
+            ax.fill_between(x, [a - h for a, h in zip(y, half)], [a + h for a, h in zip(y, half)], color=line.get_color(), alpha=0.15)
+        ax.set_xscale("log", base=2)
+        ax.axhline(cfg["target"], color="grey", linewidth=0.8, linestyle=":")
+        ax.set_xlabel("expert labels (log scale)")
+        ax.set_ylabel("normalized score")
+        ax.set_title(f"{task}: score against labels at equal budgets")
+        ax.legend(fontsize=8)
+        path = folder / f"{task}.png"
+        _save(fig, path)
+        paths.append(path)
+    return paths

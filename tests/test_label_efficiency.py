@@ -1,0 +1,102 @@
+"""The label-efficiency benchmark (recipes/label_efficiency): its jobs, summaries and a quick run of every cell."""
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from builders import REPO
+
+if str(REPO / "recipes") not in sys.path:
+    sys.path.insert(0, str(REPO / "recipes"))  # jobs, compose
+# under its own name: recipes/table1/utils.py is "utils" to the Table 1 tests
+_spec = importlib.util.spec_from_file_location("label_efficiency_utils", REPO / "recipes" / "label_efficiency" / "utils.py")
+le = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(le)
+
+BASE = {"tasks": ["cartpole"], "arms": list(le.ARMS), "budgets": {"cartpole": [2, 4, 8]}, "seeds": 2, "first_seed": 0,
+        "workers": 1, "threads": 1, "target": 0.9, "quick": False, "figures": False, "warmup_fraction": 0.25}
+
+
+def test_the_runs_last_as_long_as_their_tasks_protocol():
+    assert le.total_frames("cartpole", False) == 1000 and le.total_frames("cartpole", True) == 120
+    assert le.total_frames("pendulum_swingup", False) > 0
+
+
+def test_the_area_and_the_labels_to_the_target():
+    assert le.area([2, 4, 8], [1.0, 1.0, 1.0]) == 1.0
+    assert le.area([2, 4, 8], [0.0, 0.5, 1.0]) == pytest.approx(0.5)
+    assert le.labels_to_reach([2, 4, 8], [0.5, 0.8, 1.0], 0.9) == pytest.approx(2 ** 2.5)
+    assert le.labels_to_reach([2, 4], [0.5, 0.8], 0.9) is None
+    assert le.labels_to_reach([2, 4], [0.95, 1.0], 0.9) == 2
+
+
+def test_every_arm_runs_under_the_budget_with_the_same_warmup_and_the_rate_that_spends_it(tmp_path):
+    cfg = le.check_config({**BASE, "out": str(tmp_path)})
+    jobs = le.make_jobs(cfg)
+    assert len(jobs) == len(le.ARMS) * 3 * 2
+    frames = le.total_frames("cartpole", False)
+    for job in jobs:
+        task, arm, budget, seed = job.key.split("/")
+        k = int(budget[1:])
+        assert f"collector.label_budget={k}" in job.overrides and "protocol=paper" in job.overrides
+        if arm in le.GATED:
+            assert f"gate.warmup_steps={k // 4}" in job.overrides
+        if arm in le.RATED:
+            rate = float(next(o for o in job.overrides if o.startswith("gate.rate="))[10:])
+            assert rate == pytest.approx((k - k // 4) / (frames - k // 4), rel=1e-5)
+        if arm == "bc":
+            assert f"protocol.bc_demo_steps={k}" in job.overrides and job.recipe == "bc"
+    assert len({j.run_dir for j in jobs}) == len(jobs)
+
+
+def test_bad_benchmark_options_are_refused_naming_the_field(tmp_path):
+    for change, field in (({"arms": ["uncertainty", "oracle"]}, "arms"), ({"arms": ["uncertainty"]}, "random arm"),
+                          ({"tasks": ["atari"]}, "tasks"), ({"budgets": {"cartpole": [0, 4]}}, "budgets.cartpole"),
+                          ({"seeds": 0}, "seeds"), ({"warmup_fraction": 1.0}, "warmup_fraction")):
+        with pytest.raises(ValueError, match=field):
+            le.check_config({**BASE, **change, "out": str(tmp_path)})
+
+
+def _rows(arm: str, scores: dict[int, list[float]]):
+    return [{"task": "cartpole", "arm": arm, "budget": b, "seed": s, "expert_labels": b, "normalized_score": v}
+            for b, values in scores.items() for s, v in enumerate(values)]
+
+
+def test_the_paired_difference_against_random_is_signed_and_has_an_interval():
+    cfg = {**BASE, "arms": ["uncertainty", "random"]}
+    rows = _rows("uncertainty", {2: [0.6, 0.7, 0.8], 4: [0.9, 1.0, 0.95], 8: [1.0, 1.0, 1.0]})
+    rows += _rows("random", {2: [0.2, 0.3, 0.1], 4: [0.5, 0.6, 0.4], 8: [0.9, 1.0, 0.8]})
+    summary = le.summarize(rows, cfg)["cartpole"]
+    versus = summary["uncertainty"]["area_vs_random"]
+    assert versus["seeds"] == 3 and versus["mean"] > 0 and 0 < versus["ci95"][0] <= versus["mean"] <= versus["ci95"][1]
+    assert summary["uncertainty"]["labels_to_target"] < 4 < summary["random"]["labels_to_target"] <= 8
+    assert summary["random"]["budgets"][2]["score"] == pytest.approx(0.2)
+    text = le.format_markdown({"cartpole": summary}, cfg, "# header")
+    assert "| random |" in text and "(reference)" in text and "K=8" in text
+
+
+@pytest.mark.slow
+def test_the_quick_benchmark_runs_every_arm_from_the_command_line(tmp_path):
+    out = tmp_path / "le"
+    proc = subprocess.run([sys.executable, str(REPO / "recipes/label_efficiency/label_efficiency.py"), "quick=true",
+                           "workers=2", f"out={out}"], cwd=REPO, capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "SDL_VIDEODRIVER": "dummy"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    with open(out / "label_efficiency.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["arm"] for r in rows} == set(le.ARMS) and len(rows) == len(le.ARMS) * 2
+    for r in rows:
+        assert int(r["expert_labels"]) <= int(r["budget"]) and r["task"] == "cartpole" and r["metric"] == "balanced_duration"
+        assert math.isfinite(float(r["normalized_score"]))
+    summary = json.loads((out / "label_efficiency.json").read_text())
+    assert summary["runs"] == len(rows) and "area_vs_random" in summary["summary"]["cartpole"]["uncertainty"]
+    assert (out / "figures" / "cartpole.png").stat().st_size > 1000
+    assert "# Label efficiency" in (out / "label_efficiency.md").read_text()

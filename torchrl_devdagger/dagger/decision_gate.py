@@ -1,0 +1,106 @@
+"""A decision-aware gate: query where the novice's ACTION is likely wrong, not merely where its output is uncertain."""
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+
+from torchrl_devdagger._validation import check_choice, check_positive, check_probability
+from torchrl_devdagger.dagger.gates import Gate, GateDecision
+
+__all__ = ["DECISION_MAPPINGS", "DecisionGate", "wrong_action_probability"]
+
+#: How the novice's outputs become its action (a task's ``action_mapping``).
+DECISION_MAPPINGS = ("discrete", "argmax", "identity")
+
+_SQRT2 = math.sqrt(2.0)
+
+
+def _normal_cdf(x: torch.Tensor) -> torch.Tensor:
+    return 0.5 * torch.erfc(-x / _SQRT2)
+
+
+def wrong_action_probability(loc: torch.Tensor, std: torch.Tensor, mapping: str, tolerance: float = 0.1) -> torch.Tensor:
+    """The posterior probability that the novice's action differs from the one its latent function f would give,
+    per env (float64 ``[*batch]``), from the mean ``loc`` and std ``std`` of f (``[*batch, m]``):
+
+    - ``discrete`` (one output, ``action = f > 0``): ``Phi(-|mu| / sigma)``, that f has the other sign;
+    - ``argmax`` (K outputs): the probability that the runner-up output beats the top one,
+      ``Phi(-(mu_1 - mu_2) / sqrt(sigma_1^2 + sigma_2^2))`` (outputs taken as independent);
+    - ``identity`` (a continuous action): the largest over dims of ``P(|f - mu| > tolerance) = 2 Phi(-tolerance / sigma)``.
+
+    A zero std gives 0 (the action is certain), a non-finite one 1.
+    """
+    mapping = check_choice("gate.mapping", mapping, DECISION_MAPPINGS)
+    loc, std = loc.to(torch.float64), std.to(torch.float64)
+    bad = ~torch.isfinite(std).all(-1) | ~torch.isfinite(loc).all(-1)
+    std, loc = torch.nan_to_num(std, nan=1.0, posinf=1.0), torch.nan_to_num(loc)
+    tiny = torch.finfo(torch.float64).tiny
+    if mapping == "discrete":
+        margin, spread = loc[..., 0].abs(), std[..., 0]
+    elif mapping == "argmax":
+        if loc.shape[-1] < 2:
+            return torch.where(bad, 1.0, torch.zeros(loc.shape[:-1], dtype=torch.float64, device=loc.device))
+        top = loc.topk(2, dim=-1)
+        sigma = std.gather(-1, top.indices)
+        margin, spread = top.values[..., 0] - top.values[..., 1], sigma.pow(2).sum(-1).sqrt()
+    else:
+        margin, spread = torch.full_like(std, float(tolerance)), std
+    probability = _normal_cdf(-margin / spread.clamp_min(tiny))
+    if mapping == "identity":
+        probability = (2.0 * probability).amax(-1)
+    return torch.where(bad, 1.0, probability)
+
+
+class DecisionGate(Gate):
+    """Query iff the posterior probability that the novice's action is wrong exceeds ``p``.
+
+    An uncertainty gate asks wherever the std is large, also where the mean is so far from the decision boundary that
+    no plausible f would act otherwise (cart-pole: a pole falling fast, with a large command). This gate reads the
+    novice's mean ``"loc"`` beside its latent std and asks only where the ACTION could flip:
+    :func:`wrong_action_probability` (``Phi(-|mu| / sigma)`` for a two-action sign, the top-two margin for an argmax,
+    ``P(|f - mu| > tolerance)`` for continuous actions). The reported threshold is ``p``. A step without the
+    novice's entries queries.
+
+    Args:
+        p (float): query iff the probability exceeds it, in [0, 1).
+        mapping (str): the task's action mapping (``discrete``, ``argmax``, ``identity``; the recipes take the task's).
+        std (str): ``latent`` (the noise-free std of f, default: the action is f's) or ``predictive``.
+        tolerance (float): ``identity`` only: the action error that counts as wrong, in the label's units.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> gate = DecisionGate(p=0.1, mapping="discrete")
+        >>> td = TensorDict(loc=torch.tensor([[2.0], [0.1], [-0.1]]), latent_scale=torch.tensor([[1.0], [1.0], [0.01]]),
+        ...                 batch_size=[3])
+        >>> gate.decide(td).query  # far from the boundary; near it and uncertain; near it but certain
+        tensor([False,  True, False])
+    """
+
+    def __init__(self, p: float = 0.1, mapping: str = "discrete", std: str = "latent", tolerance: float = 0.1):
+        self.p = check_probability("gate.p", p)
+        if self.p >= 1:
+            raise ValueError("gate.p=1 is not allowed: it must be in [0, 1) (gate=never never asks).")
+        self.mapping = check_choice("gate.mapping", mapping, DECISION_MAPPINGS)
+        self.std = check_choice("gate.std", std, ("predictive", "latent"))
+        self.tolerance = check_positive("gate.tolerance", tolerance)
+        self.std_key: NestedKey = "latent_scale" if self.std == "latent" else "scale"
+        self.loc_key: NestedKey = "loc"
+
+    def score(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        """The wrong-action probability per env, or ``None`` when the novice's mean or std is missing."""
+        loc, std = tensordict.get(self.loc_key, None), tensordict.get(self.std_key, None)
+        if loc is None or std is None:
+            return None
+        return wrong_action_probability(loc, std, self.mapping, self.tolerance)
+
+    def decide(self, tensordict: TensorDictBase) -> GateDecision:
+        threshold = torch.full(tensordict.batch_size, self.p, device=tensordict.device)
+        score = self.score(tensordict)
+        if score is None:
+            query = self._constant(tensordict, True)
+            return GateDecision(query, query, threshold)
+        query = (score > self.p).to(tensordict.device)
+        return GateDecision(query, query, threshold)
