@@ -183,6 +183,14 @@ def test_calibration_report_state_gp(state_novice):
     assert math.isfinite(calibration_report(policy, own)["coverage_2sigma"])
 
 
+def test_calibration_report_of_a_novice_without_labels_has_no_distance_figures(state_novice):
+    policy, train, heldout = state_novice
+    report = calibration_report(policy, heldout, train_states=train["observation"][:0])  # a run that took no label
+    assert math.isnan(report["auroc_far_near"]) and math.isnan(report["spearman_std_distance"])
+    assert report["n_near"] == report["n_far"] == 0 and report["n_train"] == 0
+    assert math.isfinite(report["coverage_1sigma"]) and report["n"] == heldout.shape[0]
+
+
 def test_calibration_report_refuses_bad_input(state_novice):
     policy, train, heldout = state_novice
     bad = heldout[:20].clone()

@@ -100,3 +100,12 @@ def test_the_quick_benchmark_runs_every_arm_from_the_command_line(tmp_path):
     assert summary["runs"] == len(rows) and "area_vs_random" in summary["summary"]["cartpole"]["uncertainty"]
     assert (out / "figures" / "cartpole.png").stat().st_size > 1000
     assert "# Label efficiency" in (out / "label_efficiency.md").read_text()
+
+    # verify=true re-runs committed cells from scratch: the same seed gives the same numbers
+    again = tmp_path / "again"
+    proc = subprocess.run([sys.executable, str(REPO / "recipes/label_efficiency/label_efficiency.py"), "verify=true",
+                           "verify_cells=2", f"reference={out / 'label_efficiency.json'}", f"out={again}"], cwd=REPO,
+                          capture_output=True, text=True, timeout=600, env={**os.environ, "SDL_VIDEODRIVER": "dummy"})
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    report = json.loads((again / "verify" / "verify.json").read_text())
+    assert len(report) == 2 and all(r["match"] for r in report.values()), report

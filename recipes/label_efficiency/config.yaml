@@ -4,7 +4,7 @@
 #   python recipes/label_efficiency/label_efficiency.py tasks=[cartpole] seeds=3
 #   python recipes/label_efficiency/label_efficiency.py quick=true out=outputs/label_efficiency_quick   # smoke run
 tasks: [cartpole]          # task configs (recipes/conf/task); cartpole runs the paper protocol
-arms: [uncertainty, decision, random, quantile, bc, dagger]   # utils.ARMS
+arms: [uncertainty, decision, random, quantile, ensemble, bc, dagger]   # utils.ARMS
 budgets:                   # expert labels per run, per task: from far below the expert to at it
   cartpole: [2, 4, 8, 16]
   pendulum_swingup: [25, 50, 100, 200]
@@ -18,6 +18,9 @@ workers: 2                 # parallel runs (processes), `threads` cores each
 threads: 1
 quick: false               # true: 2 budgets, 1 seed, 120 steps, 2 evaluation episodes: checks the pipeline, not the method
 figures: true
+verify: false              # true: re-run `verify_cells` cells of `reference` from scratch (under out/verify) and say which match
+verify_cells: 3
+reference: docs/label_efficiency/label_efficiency.json
 out: outputs/label_efficiency   # label_efficiency.{csv,md,json}, figures/<task>.png, runs/<task>/<arm>/b<K>/seed<s>/
 
 hydra:

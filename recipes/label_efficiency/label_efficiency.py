@@ -4,6 +4,7 @@ at equal hard budgets (``collector.label_budget``), paired by seed.
     python recipes/label_efficiency/label_efficiency.py                        # every cell of config.yaml
     python recipes/label_efficiency/label_efficiency.py quick=true out=outputs/label_efficiency_quick   # smoke run
     python recipes/label_efficiency/label_efficiency.py tasks=[cartpole] arms=[uncertainty,random] seeds=3
+    python recipes/label_efficiency/label_efficiency.py verify=true     # re-run 3 committed cells, say which match
 
 Every (task, arm, budget, seed) is one run of ``recipes/devdagger/devdagger.py`` (``utils.ARMS``: the recipe and
 gate of each arm), in its own worker process; finished runs are reused. Every run evaluates its novice, the
@@ -14,6 +15,7 @@ score at each budget with its 95% interval, the area under score against log2(la
 """
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -26,7 +28,19 @@ from omegaconf import DictConfig, OmegaConf
 
 sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]  # utils; jobs, compose
 from jobs import run_jobs  # noqa: E402
-from utils import CONF, check_config, format_markdown, make_figures, make_jobs, run_row, summarize, write_csv, write_json  # noqa: E402
+from utils import (  # noqa: E402
+    CONF,
+    check_config,
+    compare,
+    format_markdown,
+    make_figures,
+    make_jobs,
+    run_row,
+    summarize,
+    verify_jobs,
+    write_csv,
+    write_json,
+)
 
 
 def _commit() -> str:
@@ -40,7 +54,10 @@ def _commit() -> str:
 @hydra.main(config_path=".", config_name="config", version_base=None)
 def main(cfg: DictConfig) -> None:
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
-    bench = check_config(OmegaConf.to_container(cfg, resolve=True))
+    plain = OmegaConf.to_container(cfg, resolve=True)
+    if plain.get("verify"):
+        return verify(plain)
+    bench = check_config(plain)
     out = bench["out"]
     out.mkdir(parents=True, exist_ok=True)
 
@@ -72,6 +89,22 @@ def main(cfg: DictConfig) -> None:
     print((out / "label_efficiency.md").read_text())
     if failed:
         raise SystemExit(f"{len(failed)} run(s) failed (see above); the tables hold the others.")
+
+
+def verify(plain: dict) -> None:
+    """Re-runs ``verify_cells`` committed cells of ``reference`` from scratch and says which give the same numbers."""
+    reference = Path(str(plain.get("reference", "docs/label_efficiency/label_efficiency.json")))
+    out = Path(str(plain.get("out"))) / "verify"
+    jobs, committed = verify_jobs(reference, int(plain.get("verify_cells", 3)), out)
+    print(f"verify: re-running {len(jobs)} cell(s) of {reference} under {out}", flush=True)
+    outcomes = run_jobs(jobs, conf=CONF, workers=int(plain.get("workers", 2)), threads=int(plain.get("threads", 1)))
+    report = {}
+    for key, outcome in sorted(outcomes.items()):
+        report[key] = {"error": outcome.error} if outcome.error else compare(committed[key], outcome.results)
+        print(f"{key}: " + ("FAILED" if outcome.error else ("matches" if report[key]["match"] else f"DIFFERS {report[key]}")))
+    (out / "verify.json").write_text(json.dumps(report, indent=2))
+    if not all(r.get("match") for r in report.values()):
+        raise SystemExit("verify: some cells do not match (see above).")
 
 
 if __name__ == "__main__":

@@ -26,11 +26,12 @@ ARMS = {
     "decision": ("devdagger", ("gate=decision",)),
     "random": ("devdagger", ("gate=random",)),
     "quantile": ("devdagger", ("gate=quantile",)),
+    "ensemble": ("devdagger", ("novice=ensemble", "gate=quantile", "gate.std=predictive")),  # its spread, budgeted
     "bc": ("bc", ()),
     "dagger": ("dagger", ()),
 }
-GATED = ("uncertainty", "decision", "random", "quantile")
-RATED = ("random", "quantile")
+GATED = ("uncertainty", "decision", "random", "quantile", "ensemble")
+RATED = ("random", "quantile", "ensemble")
 QUICK = ("protocol.eval_episodes=2", "diagnostics.episodes=0", "evaluation.curve_points=[]", "evaluation.figures=false")
 
 
@@ -283,3 +284,29 @@ def make_figures(summary: Mapping[str, Any], cfg: Mapping[str, Any], folder: Pat
         _save(fig, path)
         paths.append(path)
     return paths
+
+
+# ---------------------------------------------------------------- verify: re-run committed cells
+def verify_jobs(reference: Path, cells: int, out: Path) -> tuple[list[Job], dict[str, dict[str, Any]]]:
+    """``cells`` runs of a committed benchmark (``reference``: its ``label_efficiency.json``, with the csv beside
+    it), spread over its rows, as jobs under ``out``; and the committed row of each job, by key."""
+    committed = json.loads(reference.read_text())
+    cfg = check_config({**committed["config"], "out": str(out), "quick": committed["config"].get("quick", False)})
+    with open(reference.with_suffix(".csv")) as f:
+        rows = sorted(csv.DictReader(f), key=lambda r: (r["task"], r["arm"], int(r["budget"]), int(r["seed"])))
+    if not rows:
+        raise ValueError(f"verify: {reference.with_suffix('.csv')} has no rows.")
+    step = max(1, len(rows) // max(1, cells))
+    picked = {f"{r['task']}/{r['arm']}/b{r['budget']}/seed{r['seed']}": r for r in rows[::step][:cells]}
+    jobs = [j for j in make_jobs(cfg) if j.key in picked]
+    return jobs, picked
+
+
+def compare(committed: Mapping[str, Any], results: Mapping[str, Any]) -> dict[str, Any]:
+    """Whether a re-run gives the committed row: the same labels and normalized score (to 1e-9)."""
+    score = results.get("normalized_score")
+    want = float(committed["normalized_score"]) if committed.get("normalized_score") not in (None, "") else None
+    same_score = (score is None and want is None) or (score is not None and want is not None and abs(score - want) <= 1e-9)
+    same_labels = int(results["expert_labels"]) == int(committed["expert_labels"])
+    return {"expert_labels": [int(committed["expert_labels"]), int(results["expert_labels"])],
+            "normalized_score": [want, score], "match": bool(same_score and same_labels)}

@@ -350,8 +350,8 @@ def calibration_report(
                 f"{tuple(train_states.shape)}, not states [M, d]; pass the ground-truth train_states."
             )
     train_states = torch.as_tensor(train_states)
-    if train_states.ndim != 2 or train_states.shape[0] == 0:
-        raise ValueError(f"train_states has shape {tuple(train_states.shape)}: pass a non-empty [M, d] tensor of states.")
+    if train_states.ndim != 2:
+        raise ValueError(f"train_states has shape {tuple(train_states.shape)}: pass a [M, d] tensor of states.")
 
     states = _as_finite(f"heldout[{state_key!r}]", heldout.get(state_key)).reshape(n, -1)
     target = _as_finite(f"heldout[{target_key!r}]", heldout.get(target_key)).reshape(n, -1)
@@ -366,12 +366,16 @@ def calibration_report(
     m = target.shape[1]
     error = (loc - target).abs()
 
-    distance = nearest_neighbour_distance(
-        scaled_state_features(states, state_features, state_scales),
-        scaled_state_features(_as_finite("train_states", train_states), state_features, state_scales),
-    )
-    q_lo = float(torch.quantile(distance, far_fraction))
-    q_hi = float(torch.quantile(distance, 1.0 - far_fraction))
+    if train_states.shape[0]:
+        distance = nearest_neighbour_distance(
+            scaled_state_features(states, state_features, state_scales),
+            scaled_state_features(_as_finite("train_states", train_states), state_features, state_scales),
+        )
+        q_lo = float(torch.quantile(distance, far_fraction))
+        q_hi = float(torch.quantile(distance, 1.0 - far_fraction))
+    else:  # a novice without labels: every state is as far from its (no) data; no far/near figures
+        distance = torch.full((n,), math.nan, dtype=torch.float64)
+        q_lo = q_hi = math.nan
     near = distance <= q_lo
     far = (distance >= q_hi) & ~near
     n_near, n_far = int(near.sum()), int(far.sum())
@@ -402,7 +406,8 @@ def calibration_report(
         "spearman_std_error": spearman(flat_sd, flat_err) if flat_sd.numel() > 1 else float("nan"),
         "auroc_far_near": auc,
         "spearman_std_distance": (
-            spearman(flat_sd, distance.repeat_interleave(m)) if flat_sd.numel() > 1 else float("nan")
+            spearman(flat_sd, distance.repeat_interleave(m))
+            if flat_sd.numel() > 1 and train_states.shape[0] else float("nan")
         ),
         "coverage_1sigma": coverage(flat_err, flat_sd, 1.0),
         "coverage_2sigma": coverage(flat_err, flat_sd, 2.0),
