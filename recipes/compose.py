@@ -26,18 +26,28 @@ def compose(recipe: str, overrides: Sequence[str] = (), conf: str | Path = CONF)
     """The config ``recipe`` (``bc``, ``dagger``, ``devdagger``) of ``conf`` with hydra ``overrides``, as plain values."""
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
     from hydra.core.hydra_config import HydraConfig
+    from hydra.initialize import get_gh_backup, restore_gh_from_backup
     from omegaconf import OmegaConf, open_dict
 
     from torchrl_devdagger.config.store import register_configs
 
     register_configs()
-    with initialize_config_dir(config_dir=str(Path(conf).resolve()), version_base=None, job_name=recipe):
-        cfg = hydra_compose(config_name=recipe, overrides=list(overrides), return_hydra_config=True)
-        HydraConfig.instance().set_config(cfg)  # for the ${hydra:...} interpolations (e.g. logger.exp_name)
-        with open_dict(cfg):
-            del cfg["hydra"]
-        return OmegaConf.to_container(cfg, resolve=True)
+    # inside a hydra app (a multi-run script running a job in its own process): compose beside it, then put it back
+    backup, outer = get_gh_backup(), HydraConfig.instance().cfg
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=str(Path(conf).resolve()), version_base=None, job_name=recipe):
+            cfg = hydra_compose(config_name=recipe, overrides=list(overrides), return_hydra_config=True)
+            HydraConfig.instance().set_config(cfg)  # for the ${hydra:...} interpolations (e.g. logger.exp_name)
+            with open_dict(cfg):
+                del cfg["hydra"]
+            return OmegaConf.to_container(cfg, resolve=True)
+    finally:
+        restore_gh_from_backup(backup)
+        if outer is not None:
+            HydraConfig.instance().cfg = outer
 
 
 def load_recipe() -> ModuleType:

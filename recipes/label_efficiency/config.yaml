@@ -20,7 +20,7 @@ quick: false               # true: 2 budgets, 1 seed, 120 steps, 2 evaluation ep
 figures: true
 verify: false              # true: re-run `verify_cells` cells of `reference` from scratch (under out/verify) and say which match
 verify_cells: 3
-reference: docs/label_efficiency/label_efficiency.json
+reference: docs/label_efficiency/cartpole/label_efficiency.json
 out: outputs/label_efficiency   # label_efficiency.{csv,md,json}, figures/<task>.png, runs/<task>/<arm>/b<K>/seed<s>/
 
 hydra:

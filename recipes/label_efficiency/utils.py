@@ -32,6 +32,8 @@ ARMS = {
 }
 GATED = ("uncertainty", "decision", "random", "quantile", "ensemble")
 RATED = ("random", "quantile", "ensemble")
+#: the calibration report's capture@k figures carried into the table (GP novices only; None for the others)
+CAPTURES = ("capture_at_10", "capture_at_20", "capture_unweighted_at_20", "capture_decision_at_20")
 QUICK = ("protocol.eval_episodes=2", "diagnostics.episodes=0", "evaluation.curve_points=[]", "evaluation.figures=false")
 
 
@@ -141,12 +143,13 @@ def run_row(job: Job, results: Mapping[str, Any]) -> dict[str, Any]:
         "normalized_score": results.get("normalized_score"),
         "success_rate": novice.get("success_rate"), "commit": results.get("commit"),
         "wall_seconds": results.get("train", {}).get("wall_seconds"),
+        **{key: (results.get("calibration") or {}).get(key) for key in CAPTURES},
     }
 
 
 def write_csv(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
     columns = ["task", "arm", "budget", "seed", "expert_labels", "metric", "value", "normalized_score", "success_rate",
-               "commit", "wall_seconds"]
+               *CAPTURES, "commit", "wall_seconds"]
     with open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=columns)
         writer.writeheader()
@@ -204,6 +207,9 @@ def summarize(rows: Sequence[Mapping[str, Any]], cfg: Mapping[str, Any]) -> dict
                 mean, half = mean_ci95([r["normalized_score"] for r in scores])
                 cells[budget] = {"score": mean, "ci95": half, "labels": sum(r["expert_labels"] for r in scores) / len(scores),
                                  "seeds": len(scores)}
+                for key in ("capture_at_20", "capture_decision_at_20"):
+                    values = [float(r[key]) for r in scores if r.get(key) not in (None, "") and math.isfinite(float(r[key]))]
+                    cells[budget][key] = sum(values) / len(values) if values else None
                 for r in scores:
                     by_seed.setdefault(r["seed"], []).append((budget, r["normalized_score"]))
             complete = {s: v for s, v in by_seed.items() if len(v) == len(budgets)}
@@ -247,6 +253,13 @@ def format_markdown(summary: Mapping[str, Any], cfg: Mapping[str, Any], header: 
             reach = s["labels_to_target"]
             lines.append(f"| {arm} | " + " | ".join(cells) + f" | {_f(s['area'], 3)} | "
                          f"{'not reached' if reach is None else f'{reach:.0f}'} | {vs} |")
+        lines += ["", "capture@20 on held-out states (the share of the final novice's mistake cost in the 20% of states of "
+                  "highest score; chance 0.20): the gate's std / the decision score, mean over seeds (GP novices only).", "",
+                  "| arm | " + " | ".join(f"K={b}" for b in budgets) + " |", "|---|" + "---|" * len(budgets)]
+        for arm, s in per.items():
+            cells = [f"{_f(s['budgets'][b].get('capture_at_20'))} / {_f(s['budgets'][b].get('capture_decision_at_20'))}"
+                     if b in s["budgets"] else "-" for b in budgets]
+            lines.append(f"| {arm} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
 
