@@ -3,13 +3,14 @@
 # below is a hydra override, e.g.
 #   python recipes/label_efficiency/label_efficiency.py tasks=[cartpole] seeds=3
 #   python recipes/label_efficiency/label_efficiency.py quick=true out=outputs/label_efficiency_quick   # smoke run
-tasks: [cartpole]          # task configs (recipes/conf/task); cartpole runs the paper protocol
+tasks: [cartpole]          # task configs (recipes/conf/task), or cartpole_pixels (the visual novice); cart-pole runs the paper protocol
 arms: [uncertainty, decision, random, quantile, ensemble, bc, dagger]   # utils.ARMS
 budgets:                   # expert labels per run, per task: from far below the expert to at it
   cartpole: [2, 4, 8, 16]
   pendulum_swingup: [25, 50, 100, 200]
   mountain_car: [25, 50, 100, 200]
   lunar_lander: [50, 100, 200, 400]
+  cartpole_pixels: [50, 100, 200, 400]
 warmup_fraction: 0.25      # the gated arms' warm-up: this share of the budget (rounded down), the same for each
 seeds: 5                   # training seeds per cell; paired: every arm and budget uses the same seeds
 first_seed: 0

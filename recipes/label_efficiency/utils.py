@@ -44,10 +44,19 @@ def _int(cfg: Mapping[str, Any], field: str, minimum: int) -> int:
     return value
 
 
+#: benchmark tasks that are a task config seen through the pixel pipeline (``env.from_pixels=true``)
+PIXEL_TASKS = {"cartpole_pixels": "cartpole"}
+
+
+def base_task(task: str) -> str:
+    """The task config a benchmark task runs (``cartpole_pixels``: ``cartpole``)."""
+    return PIXEL_TASKS.get(task, task)
+
+
 def check_config(cfg: Mapping[str, Any]) -> dict[str, Any]:
     """The benchmark config, checked before any run; quick mode applied."""
     tasks = list(cfg.get("tasks") or [])
-    known = sorted(p.stem for p in (CONF / "task").glob("*.yaml") if p.stem != "custom")
+    known = sorted([p.stem for p in (CONF / "task").glob("*.yaml") if p.stem != "custom"] + list(PIXEL_TASKS))
     for task in tasks:
         if task not in known:
             raise ValueError(f"tasks: {task!r} is not a shipped task; choose from {known}.")
@@ -87,14 +96,17 @@ def total_frames(task: str, quick: bool) -> int:
     import yaml
 
     preset = "paper"
-    for entry in yaml.safe_load((CONF / "task" / f"{task}.yaml").read_text()).get("defaults", []):
+    for entry in yaml.safe_load((CONF / "task" / f"{base_task(task)}.yaml").read_text()).get("defaults", []):
         if isinstance(entry, dict):
             preset = next((v for k, v in entry.items() if "protocol" in k), preset)
     return PROTOCOLS[preset].train_frames
 
 
 def task_overrides(task: str) -> tuple[str, ...]:
-    return (f"task={task}", "protocol=paper") if task in ("cartpole", "continuous_cartpole") else (f"task={task}",)
+    """The hydra overrides of a benchmark task (cart-pole: the paper protocol; ``*_pixels``: the pixel novice)."""
+    name = base_task(task)
+    overrides = (f"task={name}", "protocol=paper") if name in ("cartpole", "continuous_cartpole") else (f"task={name}",)
+    return overrides + (("env.from_pixels=true",) if task in PIXEL_TASKS else ())
 
 
 def arm_overrides(arm: str, budget: int, frames: int, warmup_fraction: float) -> tuple[str, ...]:
@@ -106,8 +118,8 @@ def arm_overrides(arm: str, budget: int, frames: int, warmup_fraction: float) ->
         overrides += (f"gate.warmup_steps={warmup}",)
         if arm in RATED:
             overrides += (f"gate.rate={min(1.0, (budget - warmup) / max(frames - warmup, 1)):.6g}",)
-    if arm == "bc":
-        overrides += (f"protocol.bc_demo_steps={budget}",)
+    if arm == "bc":  # the demonstrations of a state run or of a visual one
+        overrides += (f"protocol.bc_demo_steps={budget}", f"protocol.visual_bc_demo_steps={budget}")
     return overrides
 
 
@@ -118,6 +130,8 @@ def make_jobs(cfg: Mapping[str, Any]) -> list[Job]:
         frames = total_frames(task, cfg["quick"])
         base = (*task_overrides(task), *(QUICK + (f"collector.total_frames={frames}",) if cfg["quick"] else ()))
         for arm in cfg["arms"]:
+            if arm == "ensemble" and task in PIXEL_TASKS:
+                continue  # the MLP ensemble learns from states only: no cells (its row reads "-")
             recipe = ARMS[arm][0]
             for budget in cfg["budgets"][task]:
                 overrides = (*base, *arm_overrides(arm, budget, frames, cfg["warmup_fraction"]))
