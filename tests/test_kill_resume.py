@@ -197,7 +197,8 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, reference, kill):
 
 
 # on workers, labels reach the novice at the end of each batch: the top 20 % of the stds, so that a run labels throughout
-WORKERS = [o for o in OVERRIDES if not o.startswith("gate.rate=")] + ["gate.rate=0.2", "collector.num_workers=2"]
+WORKERS = [o for o in OVERRIDES if not o.startswith("gate.rate=")] + [
+    "gate.rate=0.2", "collector.num_workers=2", "evaluation.curve_points=[]", "evaluation.figures=false"]
 
 
 @pytest.mark.slow
