@@ -3,7 +3,7 @@
 # below is a hydra override, e.g.
 #   python recipes/label_efficiency/label_efficiency.py tasks=[cartpole] seeds=3
 #   python recipes/label_efficiency/label_efficiency.py quick=true out=outputs/label_efficiency_quick   # smoke run
-tasks: [cartpole]          # task configs (recipes/conf/task), or cartpole_pixels (the visual novice); cart-pole runs the paper protocol
+tasks: [cartpole, pendulum_swingup, mountain_car, lunar_lander]   # task configs (recipes/conf/task), or cartpole_pixels (the visual novice); cart-pole runs the paper protocol
 arms: [uncertainty, decision, random, quantile, ensemble, bc, dagger]   # utils.ARMS
 budgets:                   # expert labels per run, per task: from far below the expert to at it
   cartpole: [2, 4, 8, 16]
