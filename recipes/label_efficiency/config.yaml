@@ -4,7 +4,7 @@
 #   python recipes/label_efficiency/label_efficiency.py tasks=[cartpole] seeds=3
 #   python recipes/label_efficiency/label_efficiency.py quick=true out=outputs/label_efficiency_quick   # smoke run
 tasks: [cartpole, pendulum_swingup, mountain_car, lunar_lander]   # task configs (recipes/conf/task), or cartpole_pixels (the visual novice); cart-pole runs the paper protocol
-arms: [uncertainty, decision, random, quantile, ensemble, bc, dagger]   # utils.ARMS
+arms: [uncertainty, decision, random, quantile, ensemble, ensemble_random, bc, dagger]   # utils.ARMS
 budgets:                   # expert labels per run, per task: from far below the expert to at it
   cartpole: [2, 4, 8, 16]
   pendulum_swingup: [25, 50, 100, 200]
@@ -22,6 +22,7 @@ figures: true
 verify: false              # true: re-run `verify_cells` cells of `reference` from scratch (under out/verify) and say which match
 verify_cells: 3
 reference: docs/label_efficiency/cartpole/label_efficiency.json
+reuse: []                  # label_efficiency.csv files of earlier runs: their cells are taken as they are, not run again
 out: outputs/label_efficiency   # label_efficiency.{csv,md,json}, figures/<task>.png, runs/<task>/<arm>/b<K>/seed<s>/
 
 hydra:

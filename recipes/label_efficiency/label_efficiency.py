@@ -35,6 +35,7 @@ from utils import (  # noqa: E402
     format_markdown,
     make_figures,
     make_jobs,
+    reused_rows,
     run_row,
     summarize,
     verify_jobs,
@@ -63,7 +64,10 @@ def main(cfg: DictConfig) -> None:
 
     # one job per (task, arm, budget, seed)
     jobs = make_jobs(bench)
-    print(f"{len(jobs)} runs on {bench['workers']} worker(s); finished runs under {out / 'runs'} are reused.", flush=True)
+    taken = reused_rows(bench["reuse"], jobs)  # cells of earlier benchmarks' csv files, not run again
+    jobs = [j for j in jobs if j.key not in taken]
+    print(f"{len(jobs)} runs on {bench['workers']} worker(s), {len(taken)} rows taken from {bench['reuse']}; "
+          f"finished runs under {out / 'runs'} are reused.", flush=True)
 
     # run them, in parallel
     start = time.perf_counter()
@@ -74,11 +78,11 @@ def main(cfg: DictConfig) -> None:
         print(f"FAILED {o.job.key}:\n{o.error}", file=sys.stderr)
 
     # the per-run table, the summaries and the figures
-    rows = [run_row(o.job, o.results) for o in outcomes.values() if o.results is not None]
+    rows = [*taken.values(), *(run_row(o.job, o.results) for o in outcomes.values() if o.results is not None)]
     write_csv(rows, out / "label_efficiency.csv")
     summary = summarize(rows, bench)
     header = (f"# Label efficiency at equal budgets\n\n{date.today().isoformat()}, commit {_commit()}, "
-              f"{len(rows)} runs ({sum(o.reused for o in outcomes.values())} reused) in {minutes:.1f} min on "
+              f"{len(rows)} runs ({sum(o.reused for o in outcomes.values()) + len(taken)} reused) in {minutes:.1f} min on "
               f"{bench['workers']} worker(s): `python recipes/label_efficiency/label_efficiency.py "
               + " ".join(sys.argv[1:]) + "`")
     (out / "label_efficiency.md").write_text(format_markdown(summary, bench, header))

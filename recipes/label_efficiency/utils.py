@@ -27,11 +27,14 @@ ARMS = {
     "random": ("devdagger", ("gate=random",)),
     "quantile": ("devdagger", ("gate=quantile",)),
     "ensemble": ("devdagger", ("novice=ensemble", "gate=quantile", "gate.std=predictive")),  # its spread, budgeted
+    "ensemble_random": ("devdagger", ("novice=ensemble", "gate=random")),  # the ensemble's own random control
     "bc": ("bc", ()),
     "dagger": ("dagger", ()),
 }
-GATED = ("uncertainty", "decision", "random", "quantile", "ensemble")
-RATED = ("random", "quantile", "ensemble")
+GATED = ("uncertainty", "decision", "random", "quantile", "ensemble", "ensemble_random")
+RATED = ("random", "quantile", "ensemble", "ensemble_random")
+#: arm -> the random gate with the same novice, its paired control beside ``random`` (the GP novice's)
+SAME_NOVICE_RANDOM = {"ensemble": "ensemble_random"}
 #: the calibration report's capture@k figures carried into the table (GP novices only; None for the others)
 CAPTURES = ("capture_at_10", "capture_at_20", "capture_unweighted_at_20", "capture_decision_at_20")
 QUICK = ("protocol.eval_episodes=2", "diagnostics.episodes=0", "evaluation.curve_points=[]", "evaluation.figures=false")
@@ -81,6 +84,7 @@ def check_config(cfg: Mapping[str, Any]) -> dict[str, Any]:
         "workers": _int(cfg, "workers", 1), "threads": _int(cfg, "threads", 1),
         "target": float(cfg.get("target", 0.9)), "quick": bool(cfg.get("quick", False)),
         "figures": bool(cfg.get("figures", True)), "out": Path(str(cfg.get("out", "outputs/label_efficiency"))),
+        "reuse": [str(p) for p in (cfg.get("reuse") or [])],
     }
     if out["quick"]:
         out["seeds"] = 1
@@ -130,7 +134,7 @@ def make_jobs(cfg: Mapping[str, Any]) -> list[Job]:
         frames = total_frames(task, cfg["quick"])
         base = (*task_overrides(task), *(QUICK + (f"collector.total_frames={frames}",) if cfg["quick"] else ()))
         for arm in cfg["arms"]:
-            if arm == "ensemble" and task in PIXEL_TASKS:
+            if arm.startswith("ensemble") and task in PIXEL_TASKS:
                 continue  # the MLP ensemble learns from states only: no cells (its row reads "-")
             recipe = ARMS[arm][0]
             for budget in cfg["budgets"][task]:
@@ -171,6 +175,40 @@ def write_csv(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
             writer.writerow({c: row.get(c) for c in columns})
 
 
+def read_rows(path: Path) -> list[dict[str, Any]]:
+    """The rows of a ``label_efficiency.csv`` (a committed run's), typed as :func:`run_row` makes them; a row
+    without its key columns, or with a non-finite score, is refused."""
+    rows = []
+    with open(path, newline="") as f:
+        for line, raw in enumerate(csv.DictReader(f), start=2):
+            try:
+                row = {**raw, "budget": int(raw["budget"]), "seed": int(raw["seed"]), "expert_labels": int(raw["expert_labels"])}
+                for key in ("value", "normalized_score", "success_rate", "wall_seconds", *CAPTURES):
+                    row[key] = None if raw.get(key) in (None, "") else float(raw[key])
+            except (KeyError, TypeError, ValueError) as err:
+                raise ValueError(f"reuse: {path} line {line} is not a label_efficiency.csv row ({err!r}).") from None
+            if row["normalized_score"] is not None and not math.isfinite(row["normalized_score"]):
+                raise ValueError(f"reuse: {path} line {line} has normalized_score={raw['normalized_score']!r}; "
+                                 "a reused row's score must be finite.")
+            rows.append(row)
+    return rows
+
+
+def reused_rows(paths: Sequence[str | Path], jobs: Sequence[Job]) -> dict[str, dict[str, Any]]:
+    """The rows of the csv files ``paths`` that are cells of ``jobs``, by job key (the first file holding a cell
+    wins): the benchmark takes them as they are instead of running those jobs."""
+    keys = {j.key for j in jobs}
+    found: dict[str, dict[str, Any]] = {}
+    for path in paths:
+        if not Path(path).is_file():
+            raise ValueError(f"reuse: {str(path)!r} is not a file; give label_efficiency.csv files of earlier runs.")
+        for row in read_rows(Path(path)):
+            key = f"{row['task']}/{row['arm']}/b{row['budget']}/seed{row['seed']}"
+            if key in keys:
+                found.setdefault(key, row)
+    return found
+
+
 # ---------------------------------------------------------------- summaries
 def area(budgets: Sequence[float], scores: Sequence[float]) -> float:
     """The mean normalized score over log2(labels): the trapezoid area under score against log2(budget), divided by
@@ -200,6 +238,16 @@ def bootstrap_ci(values: Sequence[float], draws: int = 4000, seed: int = 0) -> t
     n = len(values)
     means = sorted(sum(rng.choice(values) for _ in range(n)) / n for _ in range(draws))
     return means[int(0.025 * draws)], means[min(draws - 1, int(0.975 * draws))]
+
+
+def paired_difference(areas: Mapping[int, float], reference: Mapping[int, float]) -> dict[str, Any] | None:
+    """The mean per-seed difference ``areas - reference`` over the seeds both have, with its bootstrap 95%
+    interval; None if they share no seed."""
+    paired = [areas[s] - reference[s] for s in areas if s in reference]
+    if not paired:
+        return None
+    low, high = bootstrap_ci(paired)
+    return {"mean": sum(paired) / len(paired), "ci95": [low, high], "seeds": len(paired)}
 
 
 def summarize(rows: Sequence[Mapping[str, Any]], cfg: Mapping[str, Any]) -> dict[str, Any]:
@@ -234,14 +282,13 @@ def summarize(rows: Sequence[Mapping[str, Any]], cfg: Mapping[str, Any]) -> dict
                 "area": area([b for b in budgets if b in cells], means) if means else None,
                 "labels_to_target": labels_to_reach([b for b in budgets if b in cells], means, cfg["target"]) if means else None,
             }
-        reference = seed_areas.get("random", {})
         for arm in cfg["arms"]:
-            if arm == "random":
-                continue
-            paired = [seed_areas[arm][s] - reference[s] for s in seed_areas.get(arm, {}) if s in reference]
-            if paired:
-                low, high = bootstrap_ci(paired)
-                per[arm]["area_vs_random"] = {"mean": sum(paired) / len(paired), "ci95": [low, high], "seeds": len(paired)}
+            for field, control in (("area_vs_random", "random"), ("area_vs_same_novice", SAME_NOVICE_RANDOM.get(arm))):
+                if arm == control or control is None:
+                    continue
+                versus = paired_difference(seed_areas.get(arm, {}), seed_areas.get(control, {}))
+                if versus is not None:
+                    per[arm][field] = versus
         summary[task] = per
     return summary
 
@@ -250,23 +297,27 @@ def _f(value: float | None, digits: int = 2) -> str:
     return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
 
 
+def _versus(versus: Mapping[str, Any] | None) -> str:
+    return f"{versus['mean']:+.3f} [{versus['ci95'][0]:+.3f}, {versus['ci95'][1]:+.3f}]" if versus else "-"
+
+
 def format_markdown(summary: Mapping[str, Any], cfg: Mapping[str, Any], header: str) -> str:
     lines = [header, ""]
     for task, per in summary.items():
         budgets = cfg["budgets"][task]
         lines += [f"## {task}", "", "Normalized score (mean over seeds +- 95% interval) at each label budget; labels used "
                   "in parentheses; area: mean score over log2(labels); vs random: paired area difference [bootstrap 95%].", "",
-                  "| arm | " + " | ".join(f"K={b}" for b in budgets) + f" | area | labels to {cfg['target']:g} | vs random |",
-                  "|---|" + "---|" * (len(budgets) + 3)]
+                  "| arm | " + " | ".join(f"K={b}" for b in budgets) + f" | area | labels to {cfg['target']:g} | vs random "
+                  "| vs random, same novice |",
+                  "|---|" + "---|" * (len(budgets) + 4)]
         for arm, s in per.items():
             cells = [f"{_f(s['budgets'][b]['score'])} +- {_f(s['budgets'][b]['ci95'])} ({s['budgets'][b]['labels']:.0f})"
                      if b in s["budgets"] else "-" for b in budgets]
-            versus = s.get("area_vs_random")
-            vs = "(reference)" if arm == "random" else (
-                f"{versus['mean']:+.3f} [{versus['ci95'][0]:+.3f}, {versus['ci95'][1]:+.3f}]" if versus else "-")
+            vs = "(reference)" if arm == "random" else _versus(s.get("area_vs_random"))
+            same = _versus(s.get("area_vs_same_novice")) if arm in SAME_NOVICE_RANDOM else "-"
             reach = s["labels_to_target"]
             lines.append(f"| {arm} | " + " | ".join(cells) + f" | {_f(s['area'], 3)} | "
-                         f"{'not reached' if reach is None else f'{reach:.0f}'} | {vs} |")
+                         f"{'not reached' if reach is None else f'{reach:.0f}'} | {vs} | {same} |")
         lines += ["", "capture@20 on held-out states (the share of the final novice's mistake cost in the 20% of states of "
                   "highest score; chance 0.20): the gate's std / the decision score, mean over seeds (GP novices only).", "",
                   "| arm | " + " | ".join(f"K={b}" for b in budgets) + " |", "|---|" + "---|" * len(budgets)]
