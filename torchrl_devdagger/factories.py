@@ -34,6 +34,7 @@ from torchrl_devdagger.dagger import (
     EnsembleLearner,
     ExpertQueryTransform,
     FleetGate,
+    PacedGate,
     GPLearner,
     LabelBudgetGate,
     LabelledReplayBuffer,
@@ -118,9 +119,11 @@ def make_expert(cfg: ExpertConfig | Mapping | None = None, task: TaskConfig | Ma
 
 
 def make_gate(cfg: GateConfig | Mapping | None = None, *, seed: int = 0, label_budget: int | None = None,
-              action_mapping: str | None = None):
+              action_mapping: str | None = None, total_steps: int | None = None):
     """The gate of the ``gate`` group: ``LabelBudgetGate(WarmupGate(FleetGate(gate, fleet_budget), warmup_steps),
-    label_budget)`` where those are set (``label_budget``: ``collector.label_budget``, a worker's share on workers).
+    label_budget)`` where those are set (``label_budget``: ``collector.label_budget``, a worker's share on workers),
+    with ``PacedGate(gate, label_budget, total_steps)`` in place of the fleet gate for ``gate.pace=true``
+    (``total_steps``: the env-steps this gate sees, ``collector.total_frames`` or a worker's share).
     ``action_mapping``: the task's (:func:`probe`), for ``gate=decision`` with ``gate.mapping=null``."""
     cfg = gate_config(cfg)
     options = cfg.gate_kwargs()
@@ -132,6 +135,12 @@ def make_gate(cfg: GateConfig | Mapping | None = None, *, seed: int = 0, label_b
                              "make_gate(..., action_mapping=probe(task).action_mapping), or set gate.mapping.")
         options["mapping"] = action_mapping
     gate = build_gate(cfg.name, **options)
+    if cfg.pace:
+        if label_budget is None or total_steps is None:
+            raise ValueError("gate.pace=true needs a label budget to spend: set collector.label_budget (make_gate(..., "
+                             "label_budget=K, total_steps=collector.total_frames)).")
+        if label_budget > 0:
+            gate = PacedGate(gate, label_budget, total_steps, slack=cfg.pace_slack)
     if cfg.fleet_budget is not None:
         gate = FleetGate(gate, cfg.fleet_budget)
     if cfg.warmup_steps > 0:
@@ -373,7 +382,8 @@ def make_training_env(
 def _worker_env(cfg: dict[str, Any], seeds: list[int], gate_seed: int, label_budget: int | None = None) -> EnvBase:
     cfg = RecipeConfig.from_dict(cfg)
     interface = probe(cfg.task, cfg.env)
-    gate = make_gate(cfg.gate, seed=gate_seed, label_budget=label_budget, action_mapping=interface.action_mapping)
+    gate = make_gate(cfg.gate, seed=gate_seed, label_budget=label_budget, action_mapping=interface.action_mapping,
+                     total_steps=cfg.total_frames // cfg.collector.num_workers)
     return make_training_env(cfg, make_expert(cfg.expert, cfg.task), gate, seeds=seeds, interface=interface)
 
 

@@ -64,7 +64,7 @@ def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     if cfg.collector.in_process:
         seeds = training_env_seeds(cfg.seed, cfg.collector.num_envs, resumes)
         gate = make_gate(cfg.gate, seed=cfg.seed, label_budget=cfg.collector.label_budget,
-                         action_mapping=interface.action_mapping)
+                         action_mapping=interface.action_mapping, total_steps=cfg.total_frames)
         env = make_training_env(cfg, make_expert(cfg.expert, cfg.task), gate, seeds=seeds, interface=interface)
         env.append_transform(EnvSnapshot())  # what a checkpoint needs to resume exactly
         if checkpoint is not None:

@@ -24,6 +24,8 @@ CONF = Path(__file__).resolve().parents[1] / "conf"
 ARMS = {
     "uncertainty": ("devdagger", ("gate=uncertainty",)),
     "decision": ("devdagger", ("gate=decision",)),
+    "uncertainty_paced": ("devdagger", ("gate=uncertainty", "gate.pace=true")),  # the threshold keeps to the budget
+    "decision_paced": ("devdagger", ("gate=decision", "gate.pace=true")),
     "random": ("devdagger", ("gate=random",)),
     "quantile": ("devdagger", ("gate=quantile",)),
     "ensemble": ("devdagger", ("novice=ensemble", "gate=quantile", "gate.std=predictive")),  # its spread, budgeted
@@ -31,7 +33,7 @@ ARMS = {
     "bc": ("bc", ()),
     "dagger": ("dagger", ()),
 }
-GATED = ("uncertainty", "decision", "random", "quantile", "ensemble", "ensemble_random")
+GATED = ("uncertainty", "decision", "uncertainty_paced", "decision_paced", "random", "quantile", "ensemble", "ensemble_random")
 RATED = ("random", "quantile", "ensemble", "ensemble_random")
 #: arm -> the random gate with the same novice, its paired control beside ``random`` (the GP novice's)
 SAME_NOVICE_RANDOM = {"ensemble": "ensemble_random"}

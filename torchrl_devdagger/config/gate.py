@@ -12,6 +12,7 @@ __all__ = [
     "GATE_STDS",
     "GATE_PRIORS",
     "FLEET_GATES",
+    "PACED_GATES",
     "GateConfig",
     "UncertaintyGateConfig",
     "QuantileGateConfig",
@@ -27,6 +28,8 @@ GATE_STDS = ("predictive", "latent")
 GATE_PRIORS = ("total", "latent", None)
 #: Gates with a std and a threshold, which a fleet budget can rank by.
 FLEET_GATES = ("uncertainty", "quantile")
+#: Gates whose threshold a label budget can pace (``gate.pace``).
+PACED_GATES = ("uncertainty", "decision")
 MAX_GATE_WINDOW = 1_000_000  # the quantile gate's history is allocated in full
 
 
@@ -39,6 +42,10 @@ class GateConfig(ConfigBase):
         warmup_steps: the expert drives and labels the first steps (counted apart as forced labels).
         fleet_budget: with several envs, at most this many queries per collection step (highest std /
             threshold first; ``uncertainty`` and ``quantile`` only); ``null``: no budget.
+        pace: spend ``collector.label_budget`` over the run: the gate's threshold is scaled up while it is ahead
+            of the schedule and down while behind (:class:`~torchrl_devdagger.dagger.PacedGate`; ``uncertainty``
+            and ``decision`` only; needs a label budget).
+        pace_slack: how far off the schedule (a share of the budget after the warm-up) scales the threshold by e.
     """
 
     _group: ClassVar[str] = "gate"
@@ -46,6 +53,8 @@ class GateConfig(ConfigBase):
     name: str = "uncertainty"
     warmup_steps: int = 0
     fleet_budget: Optional[int] = None
+    pace: bool = False
+    pace_slack: float = 0.05
 
     def validate(self) -> None:
         self.name = check_choice(self.label("name"), self.name, GATE_NAMES)
@@ -58,6 +67,18 @@ class GateConfig(ConfigBase):
                     "have; set gate.fleet_budget=null."
                 )
             self.fleet_budget = check_int(self.label("fleet_budget"), self.fleet_budget, minimum=1)
+        if not isinstance(self.pace, bool):
+            raise ValueError(f"gate.pace={self.pace!r} is not allowed: true or false.")
+        if self.pace and self.name not in PACED_GATES:
+            raise ValueError(
+                f"gate.pace=true is not allowed with gate.name={self.name!r}: pacing scales a gate's threshold, which "
+                f"only the {' and '.join(PACED_GATES)} gates have (gate=random and gate=quantile spend a budget through "
+                "gate.rate); set gate.pace=false."
+            )
+        if self.pace and self.fleet_budget is not None:
+            raise ValueError("gate.pace=true with gate.fleet_budget is not supported: set one of them (gate.pace=false "
+                             "or gate.fleet_budget=null).")
+        self.pace_slack = check_positive(self.label("pace_slack"), self.pace_slack)
 
     def gate_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of the gate class (the shared fields excluded)."""

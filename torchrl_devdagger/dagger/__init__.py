@@ -1,6 +1,7 @@
 """The DAgger loop: expert-query transform, gates, aggregated dataset, novice learners, trainer."""
 from torchrl_devdagger.dagger.checkpoint import CheckpointError, can_snapshot, load_checkpoint, save_checkpoint
 from torchrl_devdagger.dagger.budget import LabelBudgetGate, split_budget
+from torchrl_devdagger.dagger.paced import PacedGate
 from torchrl_devdagger.dagger.decision_gate import DecisionGate, wrong_action_probability
 from torchrl_devdagger.dagger.collectors import (
     BACKENDS,
@@ -54,6 +55,7 @@ __all__ = [
     "EnsembleLearner",
     "ExpertQueryTransform",
     "FleetGate",
+    "PacedGate",
     "GATES",
     "WHEN_FULL",
     "make_collector",

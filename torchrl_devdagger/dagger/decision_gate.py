@@ -96,6 +96,16 @@ class DecisionGate(Gate):
             return None
         return wrong_action_probability(loc, std, self.mapping, self.tolerance)
 
+    def ratio(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        """The wrong-action probability over ``p`` per env (> 1: the env queries; ``inf`` for a positive probability
+        when ``p = 0``), or ``None`` when the novice's mean or std is missing (a :class:`PacedGate` scales it)."""
+        score = self.score(tensordict)
+        if score is None:
+            return None
+        if self.p == 0:
+            return torch.where(score > 0, math.inf, 0.0)
+        return score / self.p
+
     def decide(self, tensordict: TensorDictBase) -> GateDecision:
         threshold = torch.full(tensordict.batch_size, self.p, device=tensordict.device)
         score = self.score(tensordict)

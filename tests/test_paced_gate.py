@@ -1,0 +1,98 @@
+"""``gate.pace=true``: a gate's own score, with a threshold that keeps to the label budget's schedule."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from builders import recipe_cfg, run_recipe
+from torchrl_devdagger.config import RecipeConfig
+from torchrl_devdagger.dagger import DecisionGate, LabelBudgetGate, PacedGate, UncertaintyGate, WarmupGate
+from torchrl_devdagger.factories import make_gate
+
+
+def _std_td(value: float, batch: int = 1) -> TensorDict:
+    return TensorDict(scale=torch.full((batch, 1), float(value)), prior_std=torch.ones(batch, 1), batch_size=[batch])
+
+
+def _run(gate, values):
+    return [bool(gate.decide(_std_td(v)).query) for v in values]
+
+
+def test_a_threshold_nothing_crosses_is_lowered_until_the_budget_is_spent_over_the_whole_run():
+    gate = PacedGate(UncertaintyGate(alpha=1.0, std="predictive"), budget=20, steps=400)
+    stds = torch.rand(400, generator=torch.Generator().manual_seed(0)) * 0.5  # all below the plain threshold 1
+    queries = _run(gate, stds.tolist())
+    assert 18 <= sum(queries) <= 21, "the budget is spent although the plain rule never asks"
+    quarters = [sum(queries[i:i + 100]) for i in range(0, 400, 100)]
+    assert min(quarters) >= 3, f"the labels spread over the run, not in one burst: {quarters}"
+    asked = stds[torch.tensor(queries)]
+    assert asked.mean() > stds.mean() + 0.1, "the paced rule still picks the larger stds"
+
+
+def test_a_burst_of_novel_states_spends_only_a_little_ahead_of_the_schedule():
+    gate = LabelBudgetGate(PacedGate(UncertaintyGate(alpha=1.0, std="predictive"), budget=40, steps=400, slack=0.05),
+                           budget=40)
+    queries = _run(gate, [5.0] * 400)  # the plain rule would ask on every step
+    first_half = sum(queries[:200])
+    assert first_half <= 20 + 3 * 2, f"at most ~3 tau (tau = 2 labels) ahead of the schedule, got {first_half}"
+    assert sum(queries) >= 38
+
+
+def test_the_schedule_starts_after_the_warmup():
+    inner = PacedGate(UncertaintyGate(alpha=1.0, std="predictive"), budget=30, steps=300)
+    gate = WarmupGate(inner, 10)
+    queries = _run(gate, [0.2] * 300)
+    assert all(queries[:10]) and inner.start == (10, 10)
+    assert 8 <= sum(queries[10:150]) <= 12, "half of the 20 labels after the warm-up by the middle of the rest"
+
+
+def test_a_fleet_counts_env_steps_and_the_state_round_trips():
+    gate = PacedGate(UncertaintyGate(alpha=1.0, std="predictive"), budget=12, steps=240)
+    stds = torch.rand(60, 4, generator=torch.Generator().manual_seed(1)) * 0.5
+    for row in stds[:30]:
+        gate.decide(TensorDict(scale=row.reshape(4, 1), prior_std=torch.ones(4, 1), batch_size=[4]))
+    assert gate.t == 120
+    state = gate.state_dict()
+    again = PacedGate(UncertaintyGate(alpha=1.0, std="predictive"), budget=12, steps=240)
+    again.load_state_dict(state)
+    for row in stds[30:]:
+        td = TensorDict(scale=row.reshape(4, 1), prior_std=torch.ones(4, 1), batch_size=[4])
+        assert torch.equal(gate.decide(td).query, again.decide(td).query)
+    assert again.spent == gate.spent and 10 <= gate.spent <= 14
+
+
+def test_the_decision_gate_paces_its_wrong_action_probability():
+    gate = DecisionGate(p=0.1, mapping="discrete")
+    td = TensorDict(loc=torch.tensor([[0.0], [3.0]]), latent_scale=torch.ones(2, 1), batch_size=[2])
+    assert torch.allclose(gate.ratio(td), torch.tensor([5.0, 0.0013499 / 0.1], dtype=torch.float64), rtol=1e-3)
+    paced = PacedGate(gate, budget=5, steps=100)
+    locs = torch.linspace(-3, 3, 100)[torch.randperm(100, generator=torch.Generator().manual_seed(2))]
+    asked = [float(loc) for loc in locs
+             if bool(paced.decide(TensorDict(loc=loc.reshape(1, 1), latent_scale=torch.full((1, 1), 0.5),
+                                             batch_size=[1])).query)]
+    # the plain rule asks wherever |loc| < 0.64 (21 of the 100 states); paced, 5 of them
+    assert 4 <= len(asked) <= 6 and max(abs(a) for a in asked) < 0.64, f"the states nearest the boundary: {asked}"
+
+
+def test_pacing_is_refused_where_it_cannot_work_naming_the_field():
+    with pytest.raises(ValueError, match="gate.pace=true is not allowed with gate.name='random'"):
+        RecipeConfig.from_dict({"gate": {"name": "random", "pace": True}})
+    with pytest.raises(ValueError, match="collector.label_budget"):
+        make_gate({"name": "uncertainty", "pace": True})
+    with pytest.raises(ValueError, match="gate.pace_slack"):
+        RecipeConfig.from_dict({"gate": {"name": "uncertainty", "pace": True, "pace_slack": 0}})
+    with pytest.raises(ValueError, match="gate.fleet_budget"):
+        RecipeConfig.from_dict({"gate": {"name": "uncertainty", "pace": True, "fleet_budget": 1}})
+    with pytest.raises(TypeError, match="ratio"):
+        PacedGate(LabelBudgetGate(UncertaintyGate(), 3), budget=3, steps=10)
+
+
+def test_a_paced_recipe_run_spends_its_budget_where_the_plain_gate_would_not(tmp_path):
+    plain = run_recipe(recipe_cfg("collector.label_budget=40", "collector.total_frames=200", "gate.alpha=5"), tmp_path / "plain")
+    paced = run_recipe(recipe_cfg("collector.label_budget=40", "collector.total_frames=200", "gate.alpha=5",
+                                  "gate.pace=true"), tmp_path / "paced")
+    warmup = plain["config"]["gate"]["warmup_steps"]
+    assert plain["expert_labels"] == warmup, "alpha=5: the plain rule never asks after the warm-up"
+    assert warmup + 0.5 * (40 - warmup) <= paced["expert_labels"] <= 40, paced["expert_labels"]
+    assert paced["config"]["gate"]["pace"] is True

@@ -1,0 +1,106 @@
+"""A budget-paced gate: the wrapped gate's own rule, with a threshold that follows the label budget's schedule."""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_devdagger._validation import check_int, check_positive
+from torchrl_devdagger.dagger.gates import Gate, GateDecision
+
+__all__ = ["PacedGate"]
+
+_MAX_EXPONENT = 50.0  # the multiplier stays in [e^-50, e^50]: finite whatever the deficit
+
+
+class PacedGate(Gate):
+    """Spends a label budget over a run: ``gate``'s rule with its threshold scaled to keep to the schedule.
+
+    An absolute threshold (DevDAgger's ``alpha * prior std``) spreads a few labels well, as each label lowers the
+    std around it; but its scale is the GP's prior, so on one task it stops asking with most of the budget left
+    and on another it never asks after the warm-up. This gate keeps the wrapped gate's score (``gate.ratio(td)``,
+    the score over its own threshold: > 1 queries under the plain rule) and queries iff ``ratio > m``, with
+
+        m = exp(-(due - spent) / tau),   due = spent_0 + (budget - spent_0) * (t - t_0) / (steps - t_0),
+
+    ``t`` the env-steps seen so far, ``spent`` the labels this gate gave (warm-up included), and ``(t_0,
+    spent_0)`` the clock and labels at its first decision after the warm-up. On schedule, ``m = 1``: the plain
+    rule. ``tau`` labels behind, the threshold is ``e`` times lower; ``tau`` ahead, ``e`` times higher. So a
+    burst of novel states spends a little ahead of the schedule and then waits, and a stretch where nothing
+    crosses the threshold lowers it until something does. ``tau = max(1, slack * (budget - spent_0))``.
+
+    Compose inside the warm-up and the cap: ``LabelBudgetGate(WarmupGate(PacedGate(gate, budget, steps), w),
+    budget)`` (:func:`~torchrl_devdagger.factories.make_gate` with ``gate.pace=true``). The reported threshold is
+    the wrapped gate's times ``m``. A step without the novice's outputs queries (the wrapped rule's choice).
+    :meth:`state_dict` holds the clock, the labels and the wrapped gate's state.
+
+    Args:
+        gate (Gate): a gate with ``ratio(tensordict)`` (:class:`~torchrl_devdagger.dagger.UncertaintyGate`,
+            :class:`~torchrl_devdagger.dagger.DecisionGate`).
+        budget (int): the labels to spread, warm-up included, >= 1 (``collector.label_budget``; a worker's share).
+        steps (int): the env-steps the gate will see, >= 1 (``collector.total_frames``; a worker's share).
+        slack (float): ``tau`` as a share of the budget left after the warm-up, > 0 (``gate.pace_slack``).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from torchrl_devdagger.dagger import UncertaintyGate
+        >>> gate = PacedGate(UncertaintyGate(alpha=1.0, std="predictive"), budget=10, steps=100)
+        >>> td = TensorDict(scale=torch.full((1, 1), 0.5), prior_std=torch.ones(1, 1), batch_size=[1])
+        >>> sum(int(gate.decide(td).query) for _ in range(100))  # never over the plain threshold, yet it spends
+        10
+    """
+
+    def __init__(self, gate: Gate, budget: int, steps: int, slack: float = 0.05):
+        if not callable(getattr(gate, "ratio", None)):
+            raise TypeError(
+                f"gate.pace=true needs a gate with a score over its threshold (ratio), as the uncertainty and decision "
+                f"gates have; got {type(gate).__name__}."
+            )
+        self.gate = gate
+        self.budget = check_int("collector.label_budget", budget, minimum=1)
+        self.steps = check_int("collector.total_frames", steps, minimum=1)
+        self.slack = check_positive("gate.pace_slack", slack)
+        self.decides_takeover = gate.decides_takeover
+        self.t = 0  # env-steps seen
+        self.spent = 0  # labels given, warm-up included
+        self.start: tuple[int, int] | None = None  # (t_0, spent_0) at the first decision after the warm-up
+
+    def multiplier(self) -> float:
+        """``m`` now: the factor on the wrapped gate's threshold (1 before the first decision)."""
+        if self.start is None:
+            return 1.0
+        t0, spent0 = self.start
+        left = max(self.budget - spent0, 0)
+        due = spent0 + left * min(1.0, (self.t - t0) / max(self.steps - t0, 1))
+        tau = max(1.0, self.slack * left)
+        return math.exp(max(-_MAX_EXPONENT, min(_MAX_EXPONENT, -(due - self.spent) / tau)))
+
+    def decide_warmup(self, tensordict: TensorDictBase) -> GateDecision:
+        decision = self.gate.decide_warmup(tensordict)
+        self.t += tensordict.batch_size.numel()
+        self.spent += int(decision.query.sum())
+        return decision
+
+    def decide(self, tensordict: TensorDictBase) -> GateDecision:
+        if self.start is None:
+            self.start = (self.t, self.spent)
+        decision = self.gate.decide(tensordict)
+        ratio = self.gate.ratio(tensordict)
+        m = self.multiplier()
+        if ratio is not None:
+            query = (ratio.reshape(tensordict.batch_size) > m).to(decision.query.device)
+            decision = GateDecision(query, query, decision.threshold * m, decision.forced, decision.denied)
+        self.t += tensordict.batch_size.numel()
+        self.spent += int(decision.query.sum())
+        return decision
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"t": self.t, "spent": self.spent, "start": None if self.start is None else list(self.start),
+                "gate": self.gate.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.t, self.spent = int(state["t"]), int(state["spent"])
+        self.start = None if state["start"] is None else (int(state["start"][0]), int(state["start"][1]))
+        self.gate.load_state_dict(state["gate"])
