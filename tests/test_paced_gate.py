@@ -39,6 +39,23 @@ def test_a_burst_of_novel_states_spends_only_a_little_ahead_of_the_schedule():
     assert sum(queries) >= 38
 
 
+@pytest.mark.parametrize("integral, low, high", [(0.05, 0.9, 1.0), (0.0, 0.0, 0.75)])
+def test_the_integral_term_spends_a_budget_whose_scores_sit_orders_of_magnitude_below_the_threshold(integral, low, high):
+    gate = PacedGate(UncertaintyGate(alpha=1.0, std="predictive"), budget=100, steps=2000, integral=integral)
+    stds = 1e-6 * (1 + torch.rand(2000, generator=torch.Generator().manual_seed(3)))
+    spent = sum(_run(gate, stds.tolist()))
+    assert low * 100 <= spent <= high * 100, f"spent {spent} of 100 with integral={integral}"
+
+
+def test_the_decision_score_ranks_in_log_space_far_below_float64():
+    gate = DecisionGate(p=0.1, mapping="argmax")
+    loc = torch.tensor([[60.0, 0.0, -1.0], [80.0, 0.0, -1.0]])
+    td = TensorDict(loc=loc, latent_scale=torch.full((2, 3), 1.0), batch_size=[2])
+    assert (gate.score(td) == 0).all(), "both probabilities underflow float64"
+    log_ratio = gate.log_ratio(td)
+    assert torch.isfinite(log_ratio).all() and log_ratio[0] > log_ratio[1]
+
+
 def test_the_schedule_starts_after_the_warmup():
     inner = PacedGate(UncertaintyGate(alpha=1.0, std="predictive"), budget=30, steps=300)
     gate = WarmupGate(inner, 10)
@@ -84,7 +101,7 @@ def test_pacing_is_refused_where_it_cannot_work_naming_the_field():
         RecipeConfig.from_dict({"gate": {"name": "uncertainty", "pace": True, "pace_slack": 0}})
     with pytest.raises(ValueError, match="gate.fleet_budget"):
         RecipeConfig.from_dict({"gate": {"name": "uncertainty", "pace": True, "fleet_budget": 1}})
-    with pytest.raises(TypeError, match="ratio"):
+    with pytest.raises(TypeError, match="log_ratio"):
         PacedGate(LabelBudgetGate(UncertaintyGate(), 3), budget=3, steps=10)
 
 
@@ -94,5 +111,5 @@ def test_a_paced_recipe_run_spends_its_budget_where_the_plain_gate_would_not(tmp
                                   "gate.pace=true"), tmp_path / "paced")
     warmup = plain["config"]["gate"]["warmup_steps"]
     assert plain["expert_labels"] == warmup, "alpha=5: the plain rule never asks after the warm-up"
-    assert warmup + 0.5 * (40 - warmup) <= paced["expert_labels"] <= 40, paced["expert_labels"]
+    assert warmup + 0.8 * (40 - warmup) <= paced["expert_labels"] <= 40, paced["expert_labels"]
     assert paced["config"]["gate"]["pace"] is True

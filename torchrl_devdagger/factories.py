@@ -140,7 +140,7 @@ def make_gate(cfg: GateConfig | Mapping | None = None, *, seed: int = 0, label_b
             raise ValueError("gate.pace=true needs a label budget to spend: set collector.label_budget (make_gate(..., "
                              "label_budget=K, total_steps=collector.total_frames)).")
         if label_budget > 0:
-            gate = PacedGate(gate, label_budget, total_steps, slack=cfg.pace_slack)
+            gate = PacedGate(gate, label_budget, total_steps, slack=cfg.pace_slack, integral=cfg.pace_integral)
     if cfg.fleet_budget is not None:
         gate = FleetGate(gate, cfg.fleet_budget)
     if cfg.warmup_steps > 0:

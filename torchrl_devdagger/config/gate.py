@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, ClassVar, Optional
 
 from torchrl_devdagger._validation import check_choice, check_int, check_positive, check_probability
@@ -46,6 +47,7 @@ class GateConfig(ConfigBase):
             of the schedule and down while behind (:class:`~torchrl_devdagger.dagger.PacedGate`; ``uncertainty``
             and ``decision`` only; needs a label budget).
         pace_slack: how far off the schedule (a share of the budget after the warm-up) scales the threshold by e.
+        pace_integral: the pacing's integral time constant, a share of the steps after the warm-up (0: none).
     """
 
     _group: ClassVar[str] = "gate"
@@ -55,6 +57,7 @@ class GateConfig(ConfigBase):
     fleet_budget: Optional[int] = None
     pace: bool = False
     pace_slack: float = 0.05
+    pace_integral: float = 0.05
 
     def validate(self) -> None:
         self.name = check_choice(self.label("name"), self.name, GATE_NAMES)
@@ -79,6 +82,11 @@ class GateConfig(ConfigBase):
             raise ValueError("gate.pace=true with gate.fleet_budget is not supported: set one of them (gate.pace=false "
                              "or gate.fleet_budget=null).")
         self.pace_slack = check_positive(self.label("pace_slack"), self.pace_slack)
+        if isinstance(self.pace_integral, bool) or not isinstance(self.pace_integral, (int, float)) or not (
+                math.isfinite(self.pace_integral) and self.pace_integral >= 0):
+            raise ValueError(f"gate.pace_integral={self.pace_integral!r} is not allowed: a share of the run's steps, "
+                             ">= 0 (0: no integral term).")
+        self.pace_integral = float(self.pace_integral)
 
     def gate_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of the gate class (the shared fields excluded)."""

@@ -10,7 +10,7 @@ from tensordict.utils import NestedKey
 from torchrl_devdagger._validation import check_choice, check_positive, check_probability
 from torchrl_devdagger.dagger.gates import Gate, GateDecision
 
-__all__ = ["DECISION_MAPPINGS", "DecisionGate", "wrong_action_probability"]
+__all__ = ["DECISION_MAPPINGS", "DecisionGate", "log_wrong_action_probability", "wrong_action_probability"]
 
 #: How the novice's outputs become its action (a task's ``action_mapping``).
 DECISION_MAPPINGS = ("discrete", "argmax", "identity")
@@ -52,6 +52,30 @@ def wrong_action_probability(loc: torch.Tensor, std: torch.Tensor, mapping: str,
     if mapping == "identity":
         probability = (2.0 * probability).amax(-1)
     return torch.where(bad, 1.0, probability)
+
+
+def log_wrong_action_probability(loc: torch.Tensor, std: torch.Tensor, mapping: str, tolerance: float = 0.1) -> torch.Tensor:
+    """``log`` of :func:`wrong_action_probability`, computed with ``log Phi`` (``torch.special.log_ndtr``): finite
+    however far the action is from flipping (``-inf`` only for a zero std)."""
+    mapping = check_choice("gate.mapping", mapping, DECISION_MAPPINGS)
+    loc, std = loc.to(torch.float64), std.to(torch.float64)
+    bad = ~torch.isfinite(std).all(-1) | ~torch.isfinite(loc).all(-1)
+    std, loc = torch.nan_to_num(std, nan=1.0, posinf=1.0), torch.nan_to_num(loc)
+    if mapping == "discrete":
+        margin, spread = loc[..., 0].abs(), std[..., 0]
+    elif mapping == "argmax":
+        if loc.shape[-1] < 2:
+            return torch.where(bad, 0.0, torch.full(loc.shape[:-1], -math.inf, dtype=torch.float64, device=loc.device))
+        top = loc.topk(2, dim=-1)
+        sigma = std.gather(-1, top.indices)
+        margin, spread = top.values[..., 0] - top.values[..., 1], sigma.pow(2).sum(-1).sqrt()
+    else:
+        margin, spread = torch.full_like(std, float(tolerance)), std
+    z = torch.where(spread > 0, -margin / torch.where(spread > 0, spread, 1.0), -math.inf)
+    log_probability = torch.special.log_ndtr(z)
+    if mapping == "identity":
+        log_probability = (math.log(2.0) + log_probability).amax(-1)
+    return torch.where(bad, 0.0, log_probability)
 
 
 class DecisionGate(Gate):
@@ -98,13 +122,19 @@ class DecisionGate(Gate):
 
     def ratio(self, tensordict: TensorDictBase) -> torch.Tensor | None:
         """The wrong-action probability over ``p`` per env (> 1: the env queries; ``inf`` for a positive probability
-        when ``p = 0``), or ``None`` when the novice's mean or std is missing (a :class:`PacedGate` scales it)."""
-        score = self.score(tensordict)
-        if score is None:
+        when ``p = 0``), or ``None`` when the novice's mean or std is missing."""
+        log_ratio = self.log_ratio(tensordict)
+        return None if log_ratio is None else log_ratio.exp()
+
+    def log_ratio(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        """``log(P(wrong action) / p)`` per env (float64), computed in log space, so that probabilities far below
+        float64's range still rank (a :class:`PacedGate` lowers its threshold to them); ``None`` when the novice's
+        mean or std is missing."""
+        loc, std = tensordict.get(self.loc_key, None), tensordict.get(self.std_key, None)
+        if loc is None or std is None:
             return None
-        if self.p == 0:
-            return torch.where(score > 0, math.inf, 0.0)
-        return score / self.p
+        log_p = -math.inf if self.p == 0 else math.log(self.p)
+        return log_wrong_action_probability(loc, std, self.mapping, self.tolerance) - log_p
 
     def decide(self, tensordict: TensorDictBase) -> GateDecision:
         threshold = torch.full(tensordict.batch_size, self.p, device=tensordict.device)

@@ -202,6 +202,11 @@ class UncertaintyGate(Gate):
         ratio = torch.where(usable, std / torch.where(usable, threshold, 1.0), math.inf)
         return ratio.amax(-1)
 
+    def log_ratio(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        """``log`` of :meth:`ratio` (``-inf`` for a zero std); ``None`` when the std or the prior std is missing."""
+        ratio = self.ratio(tensordict)
+        return None if ratio is None else ratio.log()
+
 
 def _per_output_error(key: NestedKey, std: torch.Tensor, tensordict: TensorDictBase) -> str:
     batch = tuple(tensordict.batch_size)
