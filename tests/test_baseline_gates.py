@@ -240,6 +240,12 @@ def test_recipe_end_to_end(tmp_path, overrides):
     assert results["train"]["frames"] == 90 and results["train"]["refits"] >= 1
     assert math.isfinite(results["train"]["thresholds"][-1]), "the quantile threshold is reported"
     assert len(results["novice"]["episode_lengths"]) == 2
+    refits = on_disk["train"]["refit_log"]  # one entry per refit; hyperparameters for the GP novice only
+    assert len(refits) == results["train"]["refits"] and all(r["dataset_size"] >= 20 for r in refits)
+    if "novice=ensemble" in overrides:
+        assert "outputscale" not in refits[-1] and "novice_hyperparameters" not in on_disk
+    else:
+        assert refits[-1]["outputscale"] == on_disk["novice_hyperparameters"]["outputscale"]
     if "novice=ensemble" in overrides:  # novice.pt: the ensemble's state dict
         novice = make_learner(recipe_cfg(*overrides)["novice"])
         novice.module.load_state_dict(torch.load(tmp_path / "novice.pt", weights_only=True))

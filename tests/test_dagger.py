@@ -16,6 +16,7 @@ from torchrl_devdagger.dagger import (
     LabelledReplayBuffer,
     NeverQuery,
     RandomGate,
+    TrainResult,
     UncertaintyGate,
     WarmupGate,
     load_checkpoint,
@@ -276,6 +277,52 @@ def test_threshold_follows_each_refit():
     for in_force, expected in seen[1:]:
         assert in_force == pytest.approx(expected, rel=1e-5)
     assert len({round(x, 6) for x, _ in seen[1:]}) > 1, "refits should move the threshold"
+
+
+def test_refit_log_records_each_refit_and_the_threshold_it_set():
+    trainer = cartpole_trainer(frames=240, gate=UncertaintyGate(0.7))
+    fits = []
+    original = trainer.refit
+
+    def spy():
+        info = original()
+        fits.append((trainer.result.frames, trainer.learner.module.prior_std.item(), trainer.learner.module.noise.item()))
+        return info
+
+    trainer.refit = spy
+    trainer.train()
+    log = trainer.result.refit_log
+    assert len(log) == trainer.result.refits == len(fits) >= 2
+    assert [entry["frames"] for entry in log] == [frames for frames, _, _ in fits]
+    for entry, (_, prior_std, noise) in zip(log, fits):
+        assert entry["prior_std"] == [pytest.approx(prior_std)] and entry["noise"] == [pytest.approx(noise)]
+        assert entry["outputscale"][0] > 0 and len(entry["lengthscale"]) == trainer.learner.module.lengthscale.numel() >= 1 and entry["fit_ok"] == 1.0
+    # the threshold the next batch met is the gate's alpha * prior std of that refit (none after the run's end)
+    for entry in log:
+        if entry["frames"] == trainer.result.frames:
+            assert entry["threshold"] is None
+        else:
+            assert entry["threshold"] == pytest.approx(0.7 * entry["prior_std"][0], rel=1e-5)
+    assert len({round(entry["prior_std"][0], 6) for entry in log}) > 1, "refits should move the prior std"
+    assert TrainResult.from_dict(trainer.result.to_dict()).refit_log == log  # checkpointed with the rest
+
+
+def test_logger_gets_the_hyperparameters_at_each_refit_only():
+    class Scalars:
+        def __init__(self):
+            self.logged = []
+
+        def log_scalar(self, name, value, step=None):
+            self.logged.append((name, value, step))
+
+    trainer = cartpole_trainer(frames=240, gate=UncertaintyGate(0.7))
+    trainer.logger = Scalars()
+    trainer.train()
+    outputscales = [(step, value) for name, value, step in trainer.logger.logged if name == "novice/outputscale"]
+    expected = [(entry["frames"], entry["outputscale"][0]) for entry in trainer.result.refit_log]
+    assert outputscales == [(frames, pytest.approx(value)) for frames, value in expected] and len(expected) >= 2
+    batches = [step for name, _, step in trainer.logger.logged if name == "collection/expert_labels"]
+    assert len(batches) > len(expected), "every batch is logged, the hyperparameters only after a refit"
 
 
 def test_mlp_learner_learns_the_expert():

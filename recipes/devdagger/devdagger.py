@@ -146,12 +146,8 @@ def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     results["resume_exact"] = trainer.resume_exact  # False after a resume from an episode start (not a snapshot)
     if isinstance(learner, GPLearner):
         results["calibration"] = run_diagnostics(cfg, learner, dataset, run_dir, interface)
-        gp = learner.module
-        results["novice_hyperparameters"] = {
-            "outputscale": gp.outputscale.tolist(), "noise": gp.noise.tolist(),
-            "lengthscale": gp.lengthscale.reshape(-1).tolist(), "prior_std": gp.prior_std.tolist(),
-        }
-        gp.save(run_dir / "novice.pt")  # atomic: a temporary file, then a rename
+        results["novice_hyperparameters"] = learner.hyperparameters()
+        learner.module.save(run_dir / "novice.pt")  # atomic: a temporary file, then a rename
     else:
         _write_atomically(run_dir / "novice.pt", lambda path: torch.save(learner.module.state_dict(), path))
     _write_atomically(run_dir / "results.json", lambda path: path.write_text(json.dumps(results, indent=2)))
@@ -191,7 +187,7 @@ def _results(cfg: RecipeConfig, train, stats, seeds) -> dict[str, Any]:
                                                "refit_seconds", "episode_lengths", "thresholds", "labels_per_batch",
                                                "num_envs", "labels_per_env", "novice_steps_per_env", "denied_queries",
                                                "denied_per_env", "max_labels_per_step", "episode_returns",
-                                               "query_timeline")},
+                                               "query_timeline", "refit_log")},
             "wall_seconds": train.wall_seconds,
             "query_rate": train.expert_labels / max(train.frames, 1),
             "warmup_steps": cfg.gate.warmup_steps,

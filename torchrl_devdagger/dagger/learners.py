@@ -55,6 +55,10 @@ class NoviceLearner:
         """
         raise NotImplementedError
 
+    def hyperparameters(self) -> dict[str, list[float]]:
+        """The novice's hyperparameters now, as plain lists (for the refit log and ``results.json``); none by default."""
+        return {}
+
     def state_dict(self) -> dict[str, Any]:
         return {"module": self.module.state_dict()}
 
@@ -238,6 +242,13 @@ class GPLearner(NoviceLearner):
         ok = bool(getattr(result, "success", result.get("success", True) if isinstance(result, dict) else True))
         info.update({"fit_seconds": time.perf_counter() - start, "fit_ok": float(ok)})
         return info
+
+    def hyperparameters(self) -> dict[str, list[float]]:
+        """The GP's ``outputscale``, ``noise`` and ``prior_std`` (one per output) and ``lengthscale`` (flattened),
+        in the label's units: the figures the uncertainty gate's threshold ``alpha * prior_std`` comes from."""
+        gp = self.module
+        return {"outputscale": gp.outputscale.tolist(), "noise": gp.noise.tolist(),
+                "lengthscale": gp.lengthscale.reshape(-1).tolist(), "prior_std": gp.prior_std.tolist()}
 
     def state_dict(self) -> dict[str, Any]:
         # the GP's training buffers have a fixed capacity (for weight sync): keep only their filled rows

@@ -92,6 +92,13 @@ class TrainResult:
     - ``"threshold"``: the threshold in force at the end (the last finite ``("next",
       "query_threshold")`` of the point's batches; ``nan`` if the gate had none in them).
 
+    ``refit_log`` has one dict per refit of the novice: ``frames`` (env steps at the refit),
+    ``dataset_size``, ``fit_ok``, ``fit_seconds``, the learner's hyperparameters after it
+    (:meth:`~torchrl_devdagger.dagger.learners.NoviceLearner.hyperparameters`: for a GP novice
+    ``outputscale``, ``noise``, ``lengthscale`` and ``prior_std``, lists in the label's units;
+    none for an MLP) and ``threshold``, the gate's threshold in force at the end of the first batch
+    after the refit (``None`` until that batch, or for a gate without one).
+
     Memory is bounded: at most ``max_points`` (:data:`TIMELINE_POINTS`, 1024) points; past it,
     neighbouring points merge pairwise and ``batches_per_point`` doubles, so a run of any length
     keeps 513 to 1024 points once it has more batches than that (the per-batch lists ``thresholds``, ``query_rates`` and
@@ -123,6 +130,7 @@ class TrainResult:
     episode_returns: list[float] = field(default_factory=list)
     partial_returns: list[float] = field(default_factory=list)
     query_timeline: dict[str, Any] = field(default_factory=empty_timeline)
+    refit_log: list[dict[str, Any]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain values (a deep copy: recording on goes on without changing the dict)."""

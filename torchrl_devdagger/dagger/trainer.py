@@ -285,6 +285,9 @@ class DAggerTrainer:
         rows = self.dataset.extend_labelled(data)
         self._previous_executed, self._threshold, self._lengths = self.result.record(
             data, rows, self._previous_executed, score_key=self._score_key)
+        log = self.result.refit_log
+        if log and log[-1]["threshold"] is None and math.isfinite(self._threshold):
+            log[-1]["threshold"] = self._threshold  # the threshold the refitted novice met first
         self._labels_since_refit += len(rows)
         self._last_batch = data
         self._novice_changed = False
@@ -308,6 +311,10 @@ class DAggerTrainer:
         self.result.refits += 1
         self.result.refit_seconds += info.get("fit_seconds", 0.0)
         self.result.failed_fits += int(not info.get("fit_ok", 1.0))
+        self.result.refit_log.append({
+            "frames": self.result.frames, "dataset_size": len(rows), "fit_ok": float(info.get("fit_ok", 1.0)),
+            "fit_seconds": float(info.get("fit_seconds", 0.0)), **self.learner.hyperparameters(), "threshold": None,
+        })
         self._novice_changed = True
         return info
 
@@ -335,6 +342,13 @@ class DAggerTrainer:
             scalars["novice/mean_scale"] = float(data["scale"].float().mean())
         for key, value in (fit or {}).items():
             scalars[f"train/{key}"] = float(value)
+        if fit and self.result.refit_log:  # at a refit: the hyperparameters after it, per output
+            for name, values in self.result.refit_log[-1].items():
+                if name in ("outputscale", "noise", "prior_std"):
+                    for j, value in enumerate(values):
+                        scalars[f"novice/{name}" if len(values) == 1 else f"novice/{name}_{j}"] = float(value)
+                elif name == "lengthscale" and values:
+                    scalars["novice/lengthscale_min"], scalars["novice/lengthscale_max"] = min(values), max(values)
         for name, value in scalars.items():
             if value is not None and not (isinstance(value, float) and math.isnan(value)):
                 self.logger.log_scalar(name, value, step=self.result.frames)
