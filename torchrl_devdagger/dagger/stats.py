@@ -189,9 +189,20 @@ class TrainResult:
         finite = thresholds[torch.isfinite(thresholds)]
         threshold = float(finite[-1]) if finite.numel() else math.nan
         self.thresholds.append(threshold)
+        if self.refit_log and self.refit_log[-1]["threshold"] is None and math.isfinite(threshold):
+            self.refit_log[-1]["threshold"] = threshold  # the threshold the refitted novice met first
         self.episode_returns.extend(self._count_returns(data, done))
         self._extend_timeline(data, int(queried.sum()), threshold, score_key)
         return by_env[-1].clone(), threshold, lengths
+
+    def record_refit(self, dataset_size: int, info: dict[str, Any], hyperparameters: dict[str, list[float]]) -> None:
+        """Counts a refit of the novice on ``dataset_size`` rows: its figures ``info`` (``fit_ok``, ``fit_seconds``) and
+        the learner's ``hyperparameters`` after it, as an entry of ``refit_log`` (its ``threshold``: the next batch's)."""
+        self.refits += 1
+        self.refit_seconds += info.get("fit_seconds", 0.0)
+        self.failed_fits += int(not info.get("fit_ok", 1.0))
+        self.refit_log.append({"frames": self.frames, "dataset_size": dataset_size, "fit_ok": float(info.get("fit_ok", 1.0)),
+                               "fit_seconds": float(info.get("fit_seconds", 0.0)), **hyperparameters, "threshold": None})
 
     def _count_returns(self, data: TensorDictBase, done: torch.Tensor) -> list[float]:
         """The returns of the episodes that ended in the batch (in the order of their lengths); updates the sums in progress."""

@@ -285,9 +285,6 @@ class DAggerTrainer:
         rows = self.dataset.extend_labelled(data)
         self._previous_executed, self._threshold, self._lengths = self.result.record(
             data, rows, self._previous_executed, score_key=self._score_key)
-        log = self.result.refit_log
-        if log and log[-1]["threshold"] is None and math.isfinite(self._threshold):
-            log[-1]["threshold"] = self._threshold  # the threshold the refitted novice met first
         self._labels_since_refit += len(rows)
         self._last_batch = data
         self._novice_changed = False
@@ -308,13 +305,7 @@ class DAggerTrainer:
         self._labels_since_refit = 0
         rows = self.dataset[:]  # one copy of the dataset per refit
         info = self.learner.refit(rows.get(self.input_key), rows.get("label"), rows=rows)
-        self.result.refits += 1
-        self.result.refit_seconds += info.get("fit_seconds", 0.0)
-        self.result.failed_fits += int(not info.get("fit_ok", 1.0))
-        self.result.refit_log.append({
-            "frames": self.result.frames, "dataset_size": len(rows), "fit_ok": float(info.get("fit_ok", 1.0)),
-            "fit_seconds": float(info.get("fit_seconds", 0.0)), **self.learner.hyperparameters(), "threshold": None,
-        })
+        self.result.record_refit(len(rows), info, self.learner.hyperparameters())
         self._novice_changed = True
         return info
 
