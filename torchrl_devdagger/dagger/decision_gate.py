@@ -22,6 +22,25 @@ def _normal_cdf(x: torch.Tensor) -> torch.Tensor:
     return 0.5 * torch.erfc(-x / _SQRT2)
 
 
+def _margin_and_spread(loc: torch.Tensor, std: torch.Tensor, mapping: str, tolerance: float):
+    """How far f is from changing the action and the std of that distance, per env (float64; ``[*batch, m]`` for
+    ``identity``), and which envs have a non-finite mean or std; ``None`` for the margin and spread where the action
+    cannot change (``argmax`` over one output)."""
+    mapping = check_choice("gate.mapping", mapping, DECISION_MAPPINGS)
+    loc, std = loc.to(torch.float64), std.to(torch.float64)
+    bad = ~torch.isfinite(std).all(-1) | ~torch.isfinite(loc).all(-1)
+    std, loc = torch.nan_to_num(std, nan=1.0, posinf=1.0), torch.nan_to_num(loc)
+    if mapping == "discrete":
+        return loc[..., 0].abs(), std[..., 0], bad
+    if mapping == "argmax":
+        if loc.shape[-1] < 2:
+            return None, None, bad
+        top = loc.topk(2, dim=-1)
+        sigma = std.gather(-1, top.indices)
+        return top.values[..., 0] - top.values[..., 1], sigma.pow(2).sum(-1).sqrt(), bad
+    return torch.full_like(std, float(tolerance)), std, bad
+
+
 def wrong_action_probability(loc: torch.Tensor, std: torch.Tensor, mapping: str, tolerance: float = 0.1) -> torch.Tensor:
     """The posterior probability that the novice's action differs from the one its latent function f would give,
     per env (float64 ``[*batch]``), from the mean ``loc`` and std ``std`` of f (``[*batch, m]``):
@@ -33,22 +52,10 @@ def wrong_action_probability(loc: torch.Tensor, std: torch.Tensor, mapping: str,
 
     A zero std gives 0 (the action is certain), a non-finite one 1.
     """
-    mapping = check_choice("gate.mapping", mapping, DECISION_MAPPINGS)
-    loc, std = loc.to(torch.float64), std.to(torch.float64)
-    bad = ~torch.isfinite(std).all(-1) | ~torch.isfinite(loc).all(-1)
-    std, loc = torch.nan_to_num(std, nan=1.0, posinf=1.0), torch.nan_to_num(loc)
-    tiny = torch.finfo(torch.float64).tiny
-    if mapping == "discrete":
-        margin, spread = loc[..., 0].abs(), std[..., 0]
-    elif mapping == "argmax":
-        if loc.shape[-1] < 2:
-            return torch.where(bad, 1.0, torch.zeros(loc.shape[:-1], dtype=torch.float64, device=loc.device))
-        top = loc.topk(2, dim=-1)
-        sigma = std.gather(-1, top.indices)
-        margin, spread = top.values[..., 0] - top.values[..., 1], sigma.pow(2).sum(-1).sqrt()
-    else:
-        margin, spread = torch.full_like(std, float(tolerance)), std
-    probability = _normal_cdf(-margin / spread.clamp_min(tiny))
+    margin, spread, bad = _margin_and_spread(loc, std, mapping, tolerance)
+    if margin is None:
+        return torch.where(bad, 1.0, torch.zeros(bad.shape, dtype=torch.float64, device=bad.device))
+    probability = _normal_cdf(-margin / spread.clamp_min(torch.finfo(torch.float64).tiny))
     if mapping == "identity":
         probability = (2.0 * probability).amax(-1)
     return torch.where(bad, 1.0, probability)
@@ -57,20 +64,9 @@ def wrong_action_probability(loc: torch.Tensor, std: torch.Tensor, mapping: str,
 def log_wrong_action_probability(loc: torch.Tensor, std: torch.Tensor, mapping: str, tolerance: float = 0.1) -> torch.Tensor:
     """``log`` of :func:`wrong_action_probability`, computed with ``log Phi`` (``torch.special.log_ndtr``): finite
     however far the action is from flipping (``-inf`` only for a zero std)."""
-    mapping = check_choice("gate.mapping", mapping, DECISION_MAPPINGS)
-    loc, std = loc.to(torch.float64), std.to(torch.float64)
-    bad = ~torch.isfinite(std).all(-1) | ~torch.isfinite(loc).all(-1)
-    std, loc = torch.nan_to_num(std, nan=1.0, posinf=1.0), torch.nan_to_num(loc)
-    if mapping == "discrete":
-        margin, spread = loc[..., 0].abs(), std[..., 0]
-    elif mapping == "argmax":
-        if loc.shape[-1] < 2:
-            return torch.where(bad, 0.0, torch.full(loc.shape[:-1], -math.inf, dtype=torch.float64, device=loc.device))
-        top = loc.topk(2, dim=-1)
-        sigma = std.gather(-1, top.indices)
-        margin, spread = top.values[..., 0] - top.values[..., 1], sigma.pow(2).sum(-1).sqrt()
-    else:
-        margin, spread = torch.full_like(std, float(tolerance)), std
+    margin, spread, bad = _margin_and_spread(loc, std, mapping, tolerance)
+    if margin is None:
+        return torch.where(bad, 0.0, torch.full(bad.shape, -math.inf, dtype=torch.float64, device=bad.device))
     z = torch.where(spread > 0, -margin / torch.where(spread > 0, spread, 1.0), -math.inf)
     log_probability = torch.special.log_ndtr(z)
     if mapping == "identity":
