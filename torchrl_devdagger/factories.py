@@ -6,11 +6,13 @@ when the config is built, before any work.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
+import torch
 from torchrl.envs import EnvBase, SerialEnv, TransformedEnv
 
 from torchrl_devdagger.config import (
@@ -40,6 +42,7 @@ from torchrl_devdagger.dagger import (
     LabelledReplayBuffer,
     MLPLearner,
     NoviceLearner,
+    StateEstimateLearner,
     WarmupGate,
     flip_width,
     split_budget,
@@ -237,6 +240,11 @@ def make_learner(
         )
     aux_dim = state_inputs()[1]
     if isinstance(novice, MLPNoviceConfig):  # from pixels: the MLP on the encoder's latents
+        if pixels and EncoderConfig.from_dict(encoder).objective == "state_estimate":
+            raise ValueError(
+                "encoder.objective=state_estimate needs a GP novice (novice=gp): the state-estimate novice is a GP "
+                f"on the estimated state; novice.kind={novice.kind!r} trains its encoder with the novice."
+            )
         if pixels:
             feature = make_pixel_encoder(encoder, env, aux_dim)
             input_dim = feature.latent_dim
@@ -246,11 +254,14 @@ def make_learner(
             input_dim, action_dim, feature=feature, num_cells=novice.num_cells, epochs=novice.epochs, lr=novice.lr,
             action_mapping=mapping, in_key=in_key,
         )
+    encoder = EncoderConfig.from_dict(encoder)
+    if pixels and encoder.objective == "state_estimate":
+        return _state_estimate_learner(novice, env, encoder, state_feature, int(interface.obs_shape[-1]), mapping,
+                                       action_dim, mirror, device, seed)
     gp_cfg = novice.for_pixels() if pixels else novice
     learner_options: dict[str, Any] = {}
     if pixels:
         check_gp_buffers(gp_cfg, env)
-        encoder = EncoderConfig.from_dict(encoder)
         feature = make_pixel_encoder(encoder, env, aux_dim)
         input_dim, obs_shape = feature.latent_dim, env.pixel_shape
         if encoder.state_weight > 0:
@@ -268,6 +279,32 @@ def make_learner(
         config=gp_cfg.gp_options().replace(action_mapping=mapping),
     )
     return GPLearner(gp, condition_online=gp_cfg.condition_online, mirror=mirror, **learner_options)
+
+
+def _float64(state):
+    """The state observation as it is (float64): the targets of a state estimate without a feature step."""
+    return state.to(torch.float64)
+
+
+def _state_estimate_learner(novice: GPNoviceConfig, env: EnvConfig, encoder: EncoderConfig, state_feature,
+                            obs_dim: int, mapping: str, action_dim: int, mirror: bool, device,
+                            seed: int) -> StateEstimateLearner:
+    """The GP on the state a CNN estimates from the frames (``encoder.objective=state_estimate``): the state
+    novice's GP options (``novice.pixels`` gives only the capacity) on the encoder's estimate of the task's
+    state feature (without one, of the whole state observation)."""
+    state_dim = state_feature.out_features if state_feature is not None else obs_dim
+    gp_cfg = dataclasses.replace(novice, pixels={}, capacity=novice.for_pixels().capacity)
+    check_gp_buffers(gp_cfg, env)
+    feature = make_pixel_encoder(dataclasses.replace(encoder, latent_dim=state_dim, state_weight=0.0), env)
+    gp = GPPolicy(
+        state_dim, action_dim, in_keys=["pixels"], feature=feature, obs_shape=env.pixel_shape, device=device,
+        config=gp_cfg.gp_options().replace(action_mapping=mapping),
+    )
+    return StateEstimateLearner(
+        gp, state_transform=state_feature if state_feature is not None else _float64, max_frames=encoder.max_frames, estimator_options=encoder.estimator_options(),
+        seed=seed, train_feature=encoder.train_feature, feature_growth=encoder.feature_growth,
+        condition_online=gp_cfg.condition_online, mirror=mirror,
+    )
 
 
 def make_dataset(

@@ -11,6 +11,7 @@ from torchrl_devdagger.config.gp import GPConfig
 
 __all__ = [
     "ENCODER_ARCHITECTURES",
+    "ENCODER_OBJECTIVES",
     "FEATURES",
     "NOVICE_KINDS",
     "TRAIN_FEATURE_SCHEDULES",
@@ -28,6 +29,9 @@ FEATURES = {
 }
 NOVICE_KINDS = ("gp", "mlp", "ensemble")
 ENCODER_ARCHITECTURES = ("plain", "spectral_residual")
+#: How a visual novice's encoder is trained: with the GP on its labels, or by regression onto the state.
+ENCODER_OBJECTIVES = ("marginal_likelihood", "state_estimate")
+MAX_FRAMES = 1_000_000  # encoder.max_frames: frames a state-estimate novice keeps
 #: When a visual GP novice retrains its encoder: every refit, never, or when the dataset has grown.
 TRAIN_FEATURE_SCHEDULES = ("never", "always", "growth")
 MAX_GP_CAPACITY = 1_000_000  # the GP's buffers are allocated in full at construction
@@ -184,6 +188,17 @@ class EncoderConfig(DeepKernelFit):
         feature_growth: dataset growth between encoder fits, > 1.
         state_weight: > 0: an auxiliary head regresses the simulator's state (theta*100, theta_dot*10); 0: none.
         ssl_weight: > 0: a temporal contrastive loss on consecutive frame stacks; 0: none.
+        objective: how the encoder is trained. ``marginal_likelihood`` (deep kernel learning, jointly with the
+            GP on its labels) or ``state_estimate``: by regression onto the task's scaled state (its feature
+            step, ``task.features``; without one the whole state observation) on every frame the run has seen; the GP then lives on the estimated state
+            with the state novice's options (``novice.pixels`` is not applied) and ``latent_dim`` is ignored
+            (the encoder outputs the state feature). The state is privileged information: free in simulation,
+            no expert label.
+        estimator_steps: Adam steps of each state-estimator fit (``objective=state_estimate``).
+        estimator_batch_size: frames per step of a state-estimator fit.
+        estimator_lr: learning rate of a state-estimator fit.
+        estimator_weight_decay: decoupled weight decay of a state-estimator fit.
+        max_frames: frames (with their states) a state-estimate novice keeps; the oldest are dropped.
     """
 
     _group: ClassVar[str] = "encoder"
@@ -196,6 +211,12 @@ class EncoderConfig(DeepKernelFit):
     feature_growth: float = 1.5
     state_weight: float = 0.0
     ssl_weight: float = 0.0
+    objective: str = "marginal_likelihood"
+    estimator_steps: int = 200
+    estimator_batch_size: int = 64
+    estimator_lr: float = 1e-3
+    estimator_weight_decay: float = 0.0
+    max_frames: int = 5000
 
     @classmethod
     def label(cls, name: str) -> str:
@@ -216,3 +237,21 @@ class EncoderConfig(DeepKernelFit):
             )
         self.feature_growth = float(growth)
         check_non_negative(self.label("state_weight"), self.state_weight, "0 switches the auxiliary state head off")
+        self.objective = check_choice(self.label("objective"), self.objective, ENCODER_OBJECTIVES)
+        self.estimator_steps = check_int(self.label("estimator_steps"), self.estimator_steps, minimum=0)
+        self.estimator_batch_size = check_int(self.label("estimator_batch_size"), self.estimator_batch_size, minimum=1)
+        self.estimator_lr = check_positive(self.label("estimator_lr"), self.estimator_lr)
+        self.estimator_weight_decay = check_non_negative(self.label("estimator_weight_decay"), self.estimator_weight_decay)
+        self.max_frames = check_int(self.label("max_frames"), self.max_frames, minimum=1, maximum=MAX_FRAMES)
+        if self.objective == "state_estimate" and (self.state_weight > 0 or self.ssl_weight > 0):
+            which = "state_weight" if self.state_weight > 0 else "ssl_weight"
+            raise ValueError(
+                f"encoder.{which}={getattr(self, which)!r} with encoder.objective=state_estimate: the auxiliary losses "
+                "belong to deep kernel learning (objective=marginal_likelihood). Set it to 0, or use "
+                "encoder=state_estimate, whose encoder is trained on the state alone."
+            )
+
+    def estimator_options(self) -> dict:
+        """The keywords of :func:`~torchrl_devdagger.modules.fit_state_estimator` these fields set."""
+        return {"steps": self.estimator_steps, "batch_size": self.estimator_batch_size, "lr": self.estimator_lr,
+                "weight_decay": self.estimator_weight_decay}

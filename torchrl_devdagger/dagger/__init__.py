@@ -36,6 +36,7 @@ from torchrl_devdagger.dagger.learners import (
     negate,
 )
 from torchrl_devdagger.dagger.query_transform import ExpertQueryTransform
+from torchrl_devdagger.dagger.state_estimate import FrameStore, StateEstimateLearner
 from torchrl_devdagger.dagger.resume import EnvSnapshot, find_transform
 from torchrl_devdagger.dagger.stats import TrainResult, time_ordered
 from torchrl_devdagger.dagger.trainer import DAggerTrainer, RunCheckpoint
@@ -54,6 +55,8 @@ __all__ = [
     "DAggerTrainer",
     "EnsembleLearner",
     "ExpertQueryTransform",
+    "FrameStore",
+    "StateEstimateLearner",
     "FleetGate",
     "PacedGate",
     "GATES",

@@ -47,6 +47,13 @@ class NoviceLearner:
     def condition(self, inputs: torch.Tensor, labels: torch.Tensor) -> None:
         """Adds labels between refits, if the novice can use them at once (a GP can; an MLP can't)."""
 
+    def observe(self, data: TensorDictBase) -> None:
+        """Sees every step of a collected batch, labelled or not (the state-estimate novice keeps its frames); nothing by default."""
+
+    def refit_wanted(self) -> bool:
+        """Whether the next refit point should refit even without new labels (new unlabelled data to train on); False by default."""
+        return False
+
     def refit(self, inputs: torch.Tensor, labels: torch.Tensor, rows: TensorDictBase | None = None) -> dict[str, Any]:
         """Refits on the whole dataset; returns metrics (``fit_seconds``, ``fit_ok``, ...).
 

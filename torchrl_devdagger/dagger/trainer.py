@@ -282,6 +282,7 @@ class DAggerTrainer:
         if data.get(STEP_COUNT_KEY, None) is None:
             raise ValueError(missing_step_count_message("DAggerTrainer.store"))
         data = time_ordered(data, self.num_envs, self.result.frames)
+        self.learner.observe(data)  # every step, labelled or not (a state-estimate novice keeps the frames)
         rows = self.dataset.extend_labelled(data)
         self._previous_executed, self._threshold, self._lengths = self.result.record(
             data, rows, self._previous_executed, score_key=self._score_key)
@@ -296,9 +297,10 @@ class DAggerTrainer:
         return rows
 
     def refit_due(self) -> bool:
-        """Whether a refit falls at this point of the run (every ``refit_every`` env steps and at the end) with new labels."""
+        """Whether a refit falls at this point of the run (every ``refit_every`` env steps and at the end) with new
+        labels, or with new unlabelled data the learner wants to train on (:meth:`NoviceLearner.refit_wanted`)."""
         due = self.result.frames % self._refit_frames == 0 or self.finished
-        return due and self._labels_since_refit > 0
+        return due and (self._labels_since_refit > 0 or self.learner.refit_wanted())
 
     def refit(self) -> dict[str, Any]:
         """Refits the novice on the whole dataset; returns the fit's figures (``fit_seconds``, ``fit_ok``, ...)."""

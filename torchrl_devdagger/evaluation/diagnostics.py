@@ -67,7 +67,12 @@ def run_diagnostics(cfg: RecipeConfig, learner, dataset, run_dir: str | Path, in
         predictive = calibration_report(gp, heldout, std="scale", **options)
         report.update({k: predictive[k] for k in ("coverage_1sigma", "coverage_2sigma", "mean_std")})
         report["coverage_std"] = "scale"
+    if hasattr(learner, "estimate_error") and input_key == "pixels":  # a state-estimate novice: how good its estimate is
+        rmse = learner.estimate_error(heldout.get("pixels"), heldout.get("observation"))
+        report["state_estimate_rmse"] = [float(v) for v in rmse]
     print("calibration:", format_calibration(report))
+    if "state_estimate_rmse" in report:
+        print("state estimate: held-out RMSE per feature", [round(v, 3) for v in report["state_estimate_rmse"]])
     if diag.figures:
         with torch.no_grad():
             loc, scale, _ = gp.predict(heldout.get(input_key))

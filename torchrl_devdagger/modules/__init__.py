@@ -18,6 +18,7 @@ from torchrl_devdagger.modules.gp import (
     fit_hyperparameters,
     make_likelihood,
 )
+from torchrl_devdagger.modules.state_estimator import StateEstimatorFitResult, fit_state_estimator, state_estimate_error
 from torchrl_devdagger.modules.registry import build_feature, feature_config, register_feature
 
 __all__ = [
@@ -40,6 +41,9 @@ __all__ = [
     "DeepKernelFitResult",
     "fit_deep_kernel",
     "recompute_batchnorm_statistics",
+    "fit_state_estimator",
+    "state_estimate_error",
+    "StateEstimatorFitResult",
     "register_feature",
     "feature_config",
     "build_feature",
