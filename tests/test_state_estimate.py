@@ -151,14 +151,14 @@ def test_encoder_objective_is_checked_and_selects_the_state_estimate_novice():
         EncoderConfig.from_dict({"objective": "state_estimate", "state_weight": 1.0})
     with pytest.raises(ValueError, match="encoder.estimator_steps"):
         EncoderConfig.from_dict({"estimator_steps": -3})
-    cfg = compose("devdagger", ["env.from_pixels=true", "encoder=state_estimate"])
+    cfg = compose("devdagger", ["env.from_pixels=true"])  # the default encoder of a visual run
     learner = make_learner(cfg["novice"], env=cfg["env"], encoder=cfg["encoder"], task=cfg["task"])
     assert isinstance(learner, StateEstimateLearner) and learner.mirror and learner.mirror_inputs is flip_width
     gp = learner.module
     # the state novice's GP (linear mean through the origin, fixed units) on the 2-d estimate; novice.pixels' capacity
     assert gp.input_dim == 2 and gp.feature.latent_dim == 2 and gp.mean == "linear" and gp.capacity == 2000
     torch.testing.assert_close(gp.lengthscale[0], torch.tensor([2.0, 4.0], dtype=torch.float64))
-    plain = compose("devdagger", ["env.from_pixels=true"])
+    plain = compose("devdagger", ["env.from_pixels=true", "encoder=state_aux"])
     assert type(make_learner(plain["novice"], env=plain["env"], encoder=plain["encoder"], task=plain["task"])) is GPLearner
     mlp = compose("devdagger", ["env.from_pixels=true", "encoder=state_estimate", "novice=mlp"])
     with pytest.raises(ValueError, match="needs a GP novice"):

@@ -133,7 +133,10 @@ def test_the_k_way_novice_of_mountain_car_acts_with_every_action_it_learned():
 @pytest.mark.slow
 @pytest.mark.parametrize("task,extra", [
     ("pendulum_swingup", ()), ("mountain_car", ()), ("continuous_cartpole", ()),
-    ("pendulum_swingup", ("env.from_pixels=true", "encoder.max_iterations=2", "env.frame_size=32", "encoder.blocks=2")),
+    ("pendulum_swingup", ("env.from_pixels=true", "encoder=state_aux", "encoder.max_iterations=2", "env.frame_size=32",
+                          "encoder.blocks=2")),
+    # the default visual novice: a GP on the CNN's estimate of [cos, sin, theta_dot] (the task has no feature step)
+    ("pendulum_swingup", ("env.from_pixels=true", "encoder.estimator_steps=5", "env.frame_size=32", "encoder.blocks=2")),
 ])
 def test_each_shipped_task_runs_the_recipe_and_reports_its_metric(tmp_path, task, extra):
     cfg = recipe_cfg(f"task={task}", "collector.total_frames=60", "collector.refit_every=30", "protocol.max_steps=30",

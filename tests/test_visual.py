@@ -135,7 +135,7 @@ def test_visual_devdagger_recipe_end_to_end(tmp_path):
     from torchrl_devdagger.modules.encoders import make_encoder
 
     overrides = [
-        "protocol=paper", "env.from_pixels=true", "collector.total_frames=40", "collector.refit_every=20",
+        "protocol=paper", "env.from_pixels=true", "encoder=state_aux", "collector.total_frames=40", "collector.refit_every=20",
         "encoder.max_iterations=4", "protocol.eval_episodes=1", "diagnostics.episodes=1", "diagnostics.figures=true",
         "progress=false", "logger=none", "gate.warmup_steps=10", "evaluation.curve_points=[]",
     ]
@@ -160,7 +160,7 @@ def test_visual_devdagger_recipe_end_to_end(tmp_path):
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_visual_recipe_runs_its_novice_on_cuda(tmp_path):
-    overrides = ["protocol=paper", "env.from_pixels=true", "device=cuda", "collector.total_frames=40",
+    overrides = ["protocol=paper", "env.from_pixels=true", "encoder=state_aux", "device=cuda", "collector.total_frames=40",
                  "collector.refit_every=20", "encoder.max_iterations=4", "protocol.eval_episodes=1",
                  "diagnostics.episodes=1", "progress=false", "logger=none", "gate.warmup_steps=10"]
     results = run_recipe(compose("devdagger", overrides), tmp_path)

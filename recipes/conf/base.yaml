@@ -6,7 +6,7 @@ defaults:
   - protocol: standard       # standard | paper (cart-pole's; the other tasks pick their own); presets in torchrl_devdagger/config/env.py
   - novice: gp               # gp | gp_paper | gp_task | mlp | ensemble (the tasks beyond cart-pole pick gp_task)
   - gate: uncertainty        # uncertainty | uncertainty_paper | random | quantile | beta_mixture | always | never
-  - encoder: state_aux       # the visual novice's CNN (env.from_pixels=true): paper | state_aux | spectral | self_supervised
+  - encoder: state_estimate  # the visual novice's CNN (env.from_pixels=true): state_estimate | state_aux | paper | spectral | self_supervised
   - logger: csv              # csv | tensorboard | wandb | none
   - task: cartpole           # cartpole | continuous_cartpole | pendulum_swingup | mountain_car | lunar_lander | custom (after protocol and novice: a task picks its own)
   - _self_
