@@ -128,6 +128,20 @@ def test_state_estimate_learner_trains_its_encoder_on_every_frame_seen_on_a_grow
         _learner(train_feature="sometimes")
 
 
+def test_a_late_first_fit_catches_up_to_the_steps_per_frame():
+    learner = _learner(steps_per_frame=2.0)  # at least 20 steps a fit (the options), 2 per frame seen over the run
+    learner.observe(_steps(40))
+    learner.refit(_steps(40)["pixels"][:5], torch.zeros(5, 1))
+    assert learner.last_estimator_fit.steps == 80
+    learner.observe(_steps(25, seed=1))  # 65 frames: owed 130 - 80 = 50 steps
+    learner.refit(_steps(40)["pixels"][:5], torch.zeros(5, 1))
+    assert learner.last_estimator_fit.steps == 50 and learner.state_dict()["estimator_steps"] == 130
+    fresh = _learner()
+    fresh.observe(_steps(40))
+    fresh.refit(_steps(40)["pixels"][:5], torch.zeros(5, 1))
+    assert fresh.last_estimator_fit.steps == 20  # steps_per_frame=0: the options' steps
+
+
 def test_estimator_draws_are_seeded_per_fit():
     def fit_once(seed):
         learner = _learner(seed=seed)

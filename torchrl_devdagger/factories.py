@@ -302,6 +302,7 @@ def _state_estimate_learner(novice: GPNoviceConfig, env: EnvConfig, encoder: Enc
     )
     return StateEstimateLearner(
         gp, state_transform=state_feature if state_feature is not None else _float64, max_frames=encoder.max_frames, estimator_options=encoder.estimator_options(),
+        **encoder.estimator_schedule(),
         seed=seed, train_feature=encoder.train_feature, feature_growth=encoder.feature_growth,
         condition_online=gp_cfg.condition_online, mirror=mirror,
     )

@@ -194,7 +194,10 @@ class EncoderConfig(DeepKernelFit):
             with the state novice's options (``novice.pixels`` is not applied) and ``latent_dim`` is ignored
             (the encoder outputs the state feature). The state is privileged information: free in simulation,
             no expert label.
-        estimator_steps: Adam steps of each state-estimator fit (``objective=state_estimate``).
+        estimator_steps: the fewest Adam steps of a state-estimator fit (``objective=state_estimate``).
+        estimator_steps_per_frame: a fit also runs until the estimator's steps over the run add up to this
+            many per frame seen, so that a run with few fits (BC's one, at the end) trains as long as one with
+            many; with cart-pole's DevDAgger schedule every fit stays at ``estimator_steps``.
         estimator_batch_size: frames per step of a state-estimator fit.
         estimator_lr: learning rate of a state-estimator fit.
         estimator_weight_decay: decoupled weight decay of a state-estimator fit.
@@ -213,6 +216,7 @@ class EncoderConfig(DeepKernelFit):
     ssl_weight: float = 0.0
     objective: str = "marginal_likelihood"
     estimator_steps: int = 200
+    estimator_steps_per_frame: float = 1.5
     estimator_batch_size: int = 64
     estimator_lr: float = 1e-3
     estimator_weight_decay: float = 0.0
@@ -239,6 +243,7 @@ class EncoderConfig(DeepKernelFit):
         check_non_negative(self.label("state_weight"), self.state_weight, "0 switches the auxiliary state head off")
         self.objective = check_choice(self.label("objective"), self.objective, ENCODER_OBJECTIVES)
         self.estimator_steps = check_int(self.label("estimator_steps"), self.estimator_steps, minimum=0)
+        self.estimator_steps_per_frame = check_non_negative(self.label("estimator_steps_per_frame"), self.estimator_steps_per_frame)
         self.estimator_batch_size = check_int(self.label("estimator_batch_size"), self.estimator_batch_size, minimum=1)
         self.estimator_lr = check_positive(self.label("estimator_lr"), self.estimator_lr)
         self.estimator_weight_decay = check_non_negative(self.label("estimator_weight_decay"), self.estimator_weight_decay)
@@ -255,3 +260,7 @@ class EncoderConfig(DeepKernelFit):
         """The keywords of :func:`~torchrl_devdagger.modules.fit_state_estimator` these fields set."""
         return {"steps": self.estimator_steps, "batch_size": self.estimator_batch_size, "lr": self.estimator_lr,
                 "weight_decay": self.estimator_weight_decay}
+
+    def estimator_schedule(self) -> dict:
+        """The :class:`~torchrl_devdagger.dagger.StateEstimateLearner` options these fields set (beside the fit's)."""
+        return {"steps_per_frame": self.estimator_steps_per_frame}

@@ -9,6 +9,7 @@ is privileged (free in simulation, not an expert label); the expert labels count
 """
 from __future__ import annotations
 
+import math
 import time
 from typing import Any, Callable
 
@@ -101,7 +102,9 @@ class StateEstimateLearner(GPLearner):
         max_frames (int): frames kept (the oldest are dropped). Defaults to 5000.
         estimator_options (dict, optional): keywords of
             :func:`~torchrl_devdagger.modules.fit_state_estimator` (``steps``, ``batch_size``, ``lr``,
-            ``weight_decay``).
+            ``weight_decay``); ``steps`` is the fewest steps of a fit.
+        steps_per_frame (float): a fit takes more than ``steps`` when needed to bring the estimator's
+            steps over the run to ``steps_per_frame`` times the frames seen. Defaults to 0 (never).
         seed (int): seed of the estimator's mini-batch order (one stream per encoder fit, so a
             resumed run draws what the uninterrupted one did).
         **kwargs: :class:`~torchrl_devdagger.dagger.GPLearner`'s (``condition_online``, ``mirror``,
@@ -133,6 +136,7 @@ class StateEstimateLearner(GPLearner):
         max_frames: int = 5000,
         estimator_options: dict[str, Any] | None = None,
         seed: int = 0,
+        steps_per_frame: float = 0.0,
         train_feature: str = "growth",
         **kwargs: Any,
     ):
@@ -146,6 +150,8 @@ class StateEstimateLearner(GPLearner):
         self.store = FrameStore(max_frames)
         self.estimator_options = dict(estimator_options or {})
         self.seed = int(seed)
+        self.steps_per_frame = float(steps_per_frame)
+        self._estimator_steps = 0  # Adam steps of every encoder fit so far
         self._estimator_fits = 0
         self._estimator_fit_seen = 0  # frames seen at the last encoder fit
         self.last_estimator_fit: StateEstimatorFitResult | None = None
@@ -175,7 +181,11 @@ class StateEstimateLearner(GPLearner):
             if self.mirror:
                 frames, targets = torch.cat([frames, flip_width(frames)]), torch.cat([targets, -targets])
             generator = torch.Generator().manual_seed(self.seed * 100_003 + self._estimator_fits)
-            result = fit_state_estimator(self.module.feature, frames, targets, generator=generator, **self.estimator_options)
+            options = dict(self.estimator_options)
+            owed = math.ceil(self.steps_per_frame * self.store.seen) - self._estimator_steps
+            options["steps"] = max(int(options.get("steps", 200)), owed)
+            result = fit_state_estimator(self.module.feature, frames, targets, generator=generator, **options)
+            self._estimator_steps += result.steps
             self._estimator_fits += 1
             self._estimator_fit_seen = self.store.seen
             self.module.invalidate_cache()  # the features of the GP's data changed with the weights
@@ -193,7 +203,7 @@ class StateEstimateLearner(GPLearner):
     def state_dict(self) -> dict[str, Any]:
         state = super().state_dict()
         state.update(frames=self.store.state_dict(), estimator_fits=self._estimator_fits,
-                     estimator_fit_seen=self._estimator_fit_seen)
+                     estimator_fit_seen=self._estimator_fit_seen, estimator_steps=self._estimator_steps)
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -201,3 +211,4 @@ class StateEstimateLearner(GPLearner):
         self.store.load_state_dict(state["frames"])
         self._estimator_fits = int(state["estimator_fits"])
         self._estimator_fit_seen = int(state["estimator_fit_seen"])
+        self._estimator_steps = int(state.get("estimator_steps", 0))
