@@ -193,6 +193,7 @@ def test_state_estimate_recipe_refits_on_unlabelled_frames_and_saves_a_loadable_
     assert results["expert_labels"] == 10
     # the warm-up's labels refit at 20; then no label comes, yet the frames seen grew 1.5x by 40 and by 60: refits
     assert [e["frames"] for e in log] == [20, 40, 60] and all(e["dataset_size"] == 10 for e in log)
+    assert results["calibration"]["n"] > 0
     rmse = results["calibration"]["state_estimate_rmse"]  # the estimate's error on the held-out frames, per feature
     assert len(rmse) == 2 and all(0 < v < 100 for v in rmse)
     novice = GPPolicy.load(tmp_path / "novice.pt")
@@ -223,3 +224,17 @@ def test_a_killed_state_estimate_run_resumes_to_the_same_result(tmp_path):
     resumed = run_script("devdagger", tmp_path / "unused", *overrides, f"resume={tmp_path / 'killed'}")
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert_same_run(reference, tmp_path / "killed")
+
+
+@pytest.mark.slow
+def test_no_refit_before_the_first_label_even_when_the_encoder_wants_one(tmp_path):
+    """A gate that has not asked yet (no warm-up) leaves the dataset empty at the first refit point: the encoder
+    waits for a label instead of the run failing on an empty dataset."""
+    overrides = [
+        "protocol=paper", "env.from_pixels=true", "env.frame_size=16", "encoder.blocks=2", "encoder.estimator_steps=5",
+        "novice.pixels.capacity=200", "collector.total_frames=60", "collector.refit_every=20", "gate=never",
+        "gate.warmup_steps=0", "protocol.eval_episodes=1", "diagnostics.episodes=0", "progress=false", "logger=none",
+        "evaluation.curve_points=[]", "evaluation.baselines=false",
+    ]
+    results = run_recipe(compose("devdagger", overrides), tmp_path)
+    assert results["expert_labels"] == 0 and results["train"]["refits"] == 0 and results["train"]["frames"] == 60

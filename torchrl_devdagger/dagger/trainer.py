@@ -298,9 +298,12 @@ class DAggerTrainer:
 
     def refit_due(self) -> bool:
         """Whether a refit falls at this point of the run (every ``refit_every`` env steps and at the end) with new
-        labels, or with new unlabelled data the learner wants to train on (:meth:`NoviceLearner.refit_wanted`)."""
+        labels, or with new unlabelled data the learner wants to train on (:meth:`NoviceLearner.refit_wanted`) and
+        at least one label in the dataset."""
         due = self.result.frames % self._refit_frames == 0 or self.finished
-        return due and (self._labels_since_refit > 0 or self.learner.refit_wanted())
+        if not due:
+            return False
+        return self._labels_since_refit > 0 or (len(self.dataset) > 0 and self.learner.refit_wanted())
 
     def refit(self) -> dict[str, Any]:
         """Refits the novice on the whole dataset; returns the fit's figures (``fit_seconds``, ``fit_ok``, ...)."""
