@@ -325,6 +325,30 @@ def test_linear_mean_extrapolates_linear_function():
     torch.testing.assert_close(lin.predict(xt)[2], const.predict(xt)[2], atol=1e-12, rtol=1e-12)
 
 
+def test_an_outputscale_floor_keeps_the_latent_std_where_a_linear_mean_explains_the_labels(tmp_path):
+    X = torch.rand(6, 2) * 2 - 1
+    Y = (2.0 * X[:, :1] - X[:, 1:]).to(F64)
+    free = GPPolicy(2, mean="linear", capacity=20)
+    floored = GPPolicy(2, mean="linear", capacity=20, outputscale_lower_bound=0.5)
+    for p in (free, floored):
+        p.set_data(X, Y)
+        assert p.fit().success
+    unit = floored.target_std.square().reshape(-1)
+    assert (floored.outputscale / unit >= 0.5).all()
+    assert (free.outputscale / unit < 0.05).all()  # the mean explains the labels: without a floor the signal goes
+    far = torch.tensor([[20.0, -20.0]], dtype=F64)
+    assert floored.predict(far)[2].item() > 0.9 * math.sqrt(0.5) * floored.target_std.item()
+    assert free.predict(far)[2].item() < 0.3 * floored.predict(far)[2].item()
+    floored.save(tmp_path / "novice.pt")
+    loaded = GPPolicy.load(tmp_path / "novice.pt")
+    assert loaded.config()["outputscale_lower_bound"] == 0.5
+    for a, b in zip(floored.predict(far), loaded.predict(far)):
+        torch.testing.assert_close(a, b)
+    for bad in (1.0, 0.0, -1.0):
+        with pytest.raises(ValueError, match="outputscale_lower_bound"):
+            GPPolicy(2, outputscale_lower_bound=bad)
+
+
 # --------------------------------------------------------------------------------------- errors
 def test_non_finite_input_raises_naming_the_key():
     policy, _, _ = _fitted(n=10)

@@ -66,10 +66,21 @@ def test_the_pixel_task_runs_the_visual_novice_and_leaves_out_the_state_only_ens
     assert "protocol.visual_bc_demo_steps=50" in bc.overrides
 
 
+def test_extra_overrides_reach_every_run_after_the_arms_own(tmp_path):
+    extra = ["novice.outputscale_lower_bound=0.5", "+env.fast_render=true"]
+    jobs = le.make_jobs(le.check_config({**BASE, "overrides": extra, "out": str(tmp_path)}))
+    assert all(tuple(j.overrides[-2:]) == tuple(extra) for j in jobs)
+    plain = le.make_jobs(le.check_config({**BASE, "out": str(tmp_path)}))
+    assert all(tuple(a.overrides[:-2]) == tuple(b.overrides) for a, b in zip(jobs, plain))
+
+
 def test_bad_benchmark_options_are_refused_naming_the_field(tmp_path):
     for change, field in (({"arms": ["uncertainty", "oracle"]}, "arms"), ({"arms": ["uncertainty"]}, "random arm"),
                           ({"tasks": ["atari"]}, "tasks"), ({"budgets": {"cartpole": [0, 4]}}, "budgets.cartpole"),
-                          ({"seeds": 0}, "seeds"), ({"warmup_fraction": 1.0}, "warmup_fraction")):
+                          ({"seeds": 0}, "seeds"), ({"warmup_fraction": 1.0}, "warmup_fraction"),
+                          ({"overrides": "novice.mean=constant"}, "overrides"), ({"overrides": ["novice"]}, "overrides"),
+                          ({"overrides": ["collector.label_budget=3"]}, "collector.label_budget"),
+                          ({"overrides": ["gate=always"]}, "sets gate")):
         with pytest.raises(ValueError, match=field):
             le.check_config({**BASE, **change, "out": str(tmp_path)})
 

@@ -39,6 +39,9 @@ RATED = ("random", "quantile", "ensemble", "ensemble_random")
 SAME_NOVICE_RANDOM = {"ensemble": "ensemble_random"}
 #: the calibration report's capture@k figures carried into the table (GP novices only; None for the others)
 CAPTURES = ("capture_at_10", "capture_at_20", "capture_unweighted_at_20", "capture_decision_at_20")
+#: the recipe fields each cell sets: `overrides` may not set them
+CONTROLLED = ("task", "protocol", "seed", "gate", "novice", "env.from_pixels", "collector.label_budget",
+              "gate.warmup_steps", "gate.rate", "gate.pace", "protocol.bc_demo_steps", "protocol.visual_bc_demo_steps")
 QUICK = ("protocol.eval_episodes=2", "diagnostics.episodes=0", "evaluation.curve_points=[]", "evaluation.figures=false")
 
 
@@ -80,8 +83,17 @@ def check_config(cfg: Mapping[str, Any]) -> dict[str, Any]:
     fraction = float(cfg.get("warmup_fraction", 0.25))
     if not 0 <= fraction < 1:
         raise ValueError(f"warmup_fraction={fraction!r} is not allowed: a fraction in [0, 1).")
+    extra = cfg.get("overrides") or []
+    if isinstance(extra, str) or not all(isinstance(o, str) and "=" in o.lstrip("+~") for o in extra):
+        raise ValueError(f"overrides={extra!r} is not allowed: a list of hydra overrides of the recipe, "
+                         f"e.g. [novice.outputscale_lower_bound=0.5].")
+    for o in extra:
+        key = o.lstrip("+~").split("=", 1)[0]
+        if key in CONTROLLED:
+            raise ValueError(f"overrides: {o!r} sets {key}, which the benchmark sets per cell; the fields it "
+                             f"controls are {sorted(CONTROLLED)}.")
     out = {
-        "tasks": tasks, "arms": arms, "budgets": budgets, "warmup_fraction": fraction,
+        "tasks": tasks, "arms": arms, "budgets": budgets, "warmup_fraction": fraction, "overrides": list(extra),
         "seeds": _int(cfg, "seeds", 1), "first_seed": _int(cfg, "first_seed", 0),
         "workers": _int(cfg, "workers", 1), "threads": _int(cfg, "threads", 1),
         "target": float(cfg.get("target", 0.9)), "quick": bool(cfg.get("quick", False)),
@@ -140,7 +152,7 @@ def make_jobs(cfg: Mapping[str, Any]) -> list[Job]:
                 continue  # the MLP ensemble learns from states only: no cells (its row reads "-")
             recipe = ARMS[arm][0]
             for budget in cfg["budgets"][task]:
-                overrides = (*base, *arm_overrides(arm, budget, frames, cfg["warmup_fraction"]))
+                overrides = (*base, *arm_overrides(arm, budget, frames, cfg["warmup_fraction"]), *cfg.get("overrides", ()))
                 if recipe == "bc" and cfg["quick"]:
                     overrides = tuple(o for o in overrides if not o.startswith("collector.total_frames="))
                 for seed in range(cfg["first_seed"], cfg["first_seed"] + cfg["seeds"]):

@@ -54,6 +54,9 @@ class GPConfig(ConfigBase):
         initial_outputscale: outputscale before the first fit.
         initial_lengthscale: lengthscale(s) before the first fit (one, or one per input dim); ``null``: the prior's median.
         noise_lower_bound: lower bound of the noise variance (standardized units).
+        outputscale_lower_bound: ``null`` (any positive outputscale) or a lower bound of the outputscale
+            (standardized target units). A floor keeps the latent std far from the labels from collapsing where
+            the mean explains every label (a linear mean on a few labels drives the outputscale to ~0).
         lengthscale_prior: ``default`` (log-normal around ``sqrt(input_dim)``) or ``null`` (none).
         lengthscale_lower_bound: lower bound of the lengthscales (standardized input units).
         lengthscale_upper_bound: upper bound of the lengthscales, ``null`` for none.
@@ -92,6 +95,7 @@ class GPConfig(ConfigBase):
     initial_outputscale: float = 1.0
     initial_lengthscale: Any = None
     noise_lower_bound: float = 1e-4
+    outputscale_lower_bound: Optional[float] = None
     lengthscale_prior: Optional[str] = "default"
     lengthscale_lower_bound: float = 1e-3
     lengthscale_upper_bound: Optional[float] = None
@@ -127,6 +131,13 @@ class GPConfig(ConfigBase):
         if self.initial_lengthscale is not None:
             self.initial_lengthscale = check_numbers(name("initial_lengthscale"), self.initial_lengthscale)
         self.noise_lower_bound = check_positive(name("noise_lower_bound"), self.noise_lower_bound)
+        if self.outputscale_lower_bound is not None:
+            self.outputscale_lower_bound = check_positive(name("outputscale_lower_bound"), self.outputscale_lower_bound)
+            if not self.initial_outputscale > self.outputscale_lower_bound:
+                raise ValueError(
+                    f"{name('outputscale_lower_bound')}={self.outputscale_lower_bound!r} is not allowed: it must be below "
+                    f"{name('initial_outputscale')}={self.initial_outputscale!r} (or be null for none)."
+                )
         if self.lengthscale_prior == "none":  # the YAML spelling of "no prior"
             self.lengthscale_prior = None
         self.lengthscale_prior = check_choice(name("lengthscale_prior"), self.lengthscale_prior, LENGTHSCALE_PRIORS)

@@ -90,6 +90,7 @@ class BatchIndependentExactGP(gpytorch.models.ExactGP):
         initial_lengthscale (float, optional): initial lengthscale; defaults to the prior median
             (or 1 without prior).
         initial_outputscale (float): initial outputscale (signal variance).
+        outputscale_lower_bound (float, optional): lower bound of the outputscale; None for any positive value.
 
     Examples:
         >>> import torch, gpytorch
@@ -117,6 +118,7 @@ class BatchIndependentExactGP(gpytorch.models.ExactGP):
         lengthscale_upper_bound: float | None = None,
         initial_lengthscale: float | None = None,
         initial_outputscale: float = 1.0,
+        outputscale_lower_bound: float | None = None,
     ) -> None:
         super().__init__(train_inputs, train_targets, likelihood)
         batch_shape = torch.Size([num_outputs])
@@ -148,7 +150,15 @@ class BatchIndependentExactGP(gpytorch.models.ExactGP):
                 else Interval(lengthscale_lower_bound, lengthscale_upper_bound)
             ),
         )
-        self.covar_module = gpytorch.kernels.ScaleKernel(base, batch_shape=batch_shape)
+        if outputscale_lower_bound is not None and not 0 < outputscale_lower_bound < initial_outputscale:
+            raise ValueError(
+                f"outputscale_lower_bound ({outputscale_lower_bound}) must be > 0 and below initial_outputscale "
+                f"({initial_outputscale})."
+            )
+        self.covar_module = gpytorch.kernels.ScaleKernel(
+            base, batch_shape=batch_shape,
+            outputscale_constraint=None if outputscale_lower_bound is None else GreaterThan(outputscale_lower_bound),
+        )
         if initial_lengthscale is None:
             initial_lengthscale = math.exp(float(lengthscale_prior.loc)) if isinstance(lengthscale_prior, LogNormalPrior) else 1.0
         if lengthscale_upper_bound is not None:

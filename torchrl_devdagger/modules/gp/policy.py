@@ -167,7 +167,7 @@ class GPPolicy(TensorDictModuleBase):
         self.gp = BatchIndependentExactGP(
             input_dim, action_dim, likelihood, mean=opts.mean, lengthscale_prior=opts.lengthscale_prior,
             lengthscale_lower_bound=opts.lengthscale_lower_bound, lengthscale_upper_bound=opts.lengthscale_upper_bound,
-            initial_outputscale=opts.initial_outputscale,
+            initial_outputscale=opts.initial_outputscale, outputscale_lower_bound=opts.outputscale_lower_bound,
         ).to(torch.float64)
         if initial_ls is not None:
             kernel = self.gp.covar_module.base_kernel

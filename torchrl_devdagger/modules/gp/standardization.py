@@ -72,7 +72,9 @@ def rescale_hyperparameters(gp, options: GPConfig, old_stats, new_stats) -> None
         ls = torch.minimum(ls, ub * (1 - 1e-6))
     kernel.lengthscale = ls
     var_ratio = (oy_std / ny_std).square()
-    gp.covar_module.outputscale = gp.covar_module.outputscale * var_ratio
+    scale = gp.covar_module.outputscale * var_ratio
+    slb = gp.covar_module.raw_outputscale_constraint.lower_bound  # 0 without outputscale_lower_bound
+    gp.covar_module.outputscale = torch.maximum(scale, slb * (1 + 1e-6)) if bool((slb > 0).any()) else scale
     lik = gp.likelihood
     nlb = lik.noise_covar.raw_noise_constraint.lower_bound
     lik.noise = torch.maximum(lik.noise * var_ratio.view(m, 1), nlb * (1 + 1e-6) + 1e-12)
