@@ -233,8 +233,10 @@ def test_no_refit_before_the_first_label_even_when_the_encoder_wants_one(tmp_pat
     overrides = [
         "protocol=paper", "env.from_pixels=true", "env.frame_size=16", "encoder.blocks=2", "encoder.estimator_steps=5",
         "novice.pixels.capacity=200", "collector.total_frames=60", "collector.refit_every=20", "gate=never",
-        "gate.warmup_steps=0", "protocol.eval_episodes=1", "diagnostics.episodes=0", "progress=false", "logger=none",
+        "gate.warmup_steps=0", "protocol.eval_episodes=1", "diagnostics.episodes=1", "progress=false", "logger=none",
         "evaluation.curve_points=[]", "evaluation.baselines=false",
     ]
     results = run_recipe(compose("devdagger", overrides), tmp_path)
     assert results["expert_labels"] == 0 and results["train"]["refits"] == 0 and results["train"]["frames"] == 60
+    # the diagnostics measure the label-free novice too (they took the frames for training states once)
+    assert results["calibration"]["n"] > 0 and len(results["calibration"]["state_estimate_rmse"]) == 2

@@ -47,9 +47,10 @@ def run_diagnostics(cfg: RecipeConfig, learner, dataset, run_dir: str | Path, in
         observation_key=state_key,
     )
     gp = learner.module
-    train_states = dataset[:].get(state_key) if len(dataset) else None
+    # a run that took no label: no training states (not the policy's inputs, which are frames from pixels)
+    train_states = dataset[:].get(state_key) if len(dataset) else heldout.get(state_key)[:0]
     train_labels = dataset[:].get("label") if len(dataset) else None
-    if train_states is not None and getattr(learner, "mirror", False):  # the GP holds the mirrored states too
+    if train_labels is not None and getattr(learner, "mirror", False):  # the GP holds the mirrored states too
         train_states, train_labels = torch.cat([train_states, -train_states]), torch.cat([train_labels, -train_labels])
     gate_std = "latent_scale" if getattr(cfg.gate, "std", None) == "latent" else "scale"
     # "far" and "near" by the distance in the task's feature units (cart-pole: theta*100, theta_dot*10)
@@ -82,7 +83,7 @@ def run_diagnostics(cfg: RecipeConfig, learner, dataset, run_dir: str | Path, in
             pass  # the other figures read cart-pole's theta and theta_dot
         elif input_key == "pixels":
             plot_latent_space(gp.transform_inputs(heldout.get("pixels")), heldout.get("observation"), run_dir / "latent_space.png")
-        elif train_states is not None:
+        elif train_labels is not None:
             held = heldout.get("observation").to(torch.float64)
             both = torch.cat([held, train_states.double()])  # the grid spans the held-out states too
             plot_uncertainty_map(
