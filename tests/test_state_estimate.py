@@ -172,6 +172,15 @@ def test_encoder_objective_is_checked_and_selects_the_state_estimate_novice():
     # the state novice's GP (linear mean through the origin, fixed units) on the 2-d estimate; novice.pixels' capacity
     assert gp.input_dim == 2 and gp.feature.latent_dim == 2 and gp.mean == "linear" and gp.capacity == 2000
     torch.testing.assert_close(gp.lengthscale[0], torch.tensor([2.0, 4.0], dtype=torch.float64))
+    tuned = compose("devdagger", ["env.from_pixels=true", "+novice.estimate.outputscale_lower_bound=0.25",
+                                  "+novice.estimate.capacity=300"])
+    gp = make_learner(tuned["novice"], env=tuned["env"], encoder=tuned["encoder"], task=tuned["task"]).module
+    assert gp.config()["outputscale_lower_bound"] == 0.25 and gp.capacity == 300 and gp.mean == "linear"
+    for override, message in (("outputscale_lower_bound=3.0", "novice.estimate.outputscale_lower_bound=3.0"),
+                              ("ls=3.0", r"novice.estimate: unknown field\(s\) \['ls'\]")):
+        bad = compose("devdagger", ["env.from_pixels=true", f"+novice.estimate.{override}"])
+        with pytest.raises(ValueError, match=message):
+            make_learner(bad["novice"], env=bad["env"], encoder=bad["encoder"], task=bad["task"])
     plain = compose("devdagger", ["env.from_pixels=true", "encoder=state_aux"])
     assert type(make_learner(plain["novice"], env=plain["env"], encoder=plain["encoder"], task=plain["task"])) is GPLearner
     mlp = compose("devdagger", ["env.from_pixels=true", "encoder=state_estimate", "novice=mlp"])

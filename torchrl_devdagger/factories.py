@@ -290,10 +290,10 @@ def _state_estimate_learner(novice: GPNoviceConfig, env: EnvConfig, encoder: Enc
                             obs_dim: int, mapping: str, action_dim: int, mirror: bool, device,
                             seed: int) -> StateEstimateLearner:
     """The GP on the state a CNN estimates from the frames (``encoder.objective=state_estimate``): the state
-    novice's GP options (``novice.pixels`` gives only the capacity) on the encoder's estimate of the task's
+    novice's GP options (``novice.pixels`` gives only the capacity; ``novice.estimate`` overrides them) on the encoder's estimate of the task's
     state feature (without one, of the whole state observation)."""
     state_dim = state_feature.out_features if state_feature is not None else obs_dim
-    gp_cfg = dataclasses.replace(novice, pixels={}, capacity=novice.for_pixels().capacity)
+    gp_cfg = novice.for_estimate()
     check_gp_buffers(gp_cfg, env)
     feature = make_pixel_encoder(dataclasses.replace(encoder, latent_dim=state_dim, state_weight=0.0), env)
     gp = GPPolicy(

@@ -67,7 +67,11 @@ class GPNoviceConfig(GPConfig):
         mirror: also condition on ``(-x, -u)`` for each label (cart-pole's odd symmetry; no extra query);
             ``null``: where the task has that symmetry (``task.symmetry``).
         condition_online: condition on each label the moment it is taken (hyperparameters refit per batch).
-        pixels: overrides of the fields above for a visual novice (``env.from_pixels=true``).
+        pixels: overrides of the fields above for a visual novice (``env.from_pixels=true``) trained with the GP
+            (deep kernel learning).
+        estimate: overrides of the fields above for the GP of the state-estimate novice
+            (``encoder=state_estimate``), which otherwise takes the state novice's options and the capacity of
+            ``pixels``.
 
     ``action_mapping`` follows the task (``discrete`` for cart-pole's command, ``argmax`` for K actions,
     ``identity`` for continuous ones).
@@ -80,6 +84,7 @@ class GPNoviceConfig(GPConfig):
     mirror: Optional[bool] = None
     condition_online: bool = True
     pixels: Dict[str, Any] = dataclasses.field(default_factory=dict)
+    estimate: Dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def validate(self) -> None:
         super().validate()
@@ -89,11 +94,13 @@ class GPNoviceConfig(GPConfig):
         self.condition_online = check_bool(self.label("condition_online"), self.condition_online)
         self.capacity = check_int(self.label("capacity"), self.capacity, minimum=1, maximum=MAX_GP_CAPACITY)
         self.inducing_points = check_int(self.label("inducing_points"), self.inducing_points, minimum=1, maximum=MAX_GP_CAPACITY)
-        pixels = as_group("novice.pixels", self.pixels)
-        unknown = sorted(set(pixels) - set(self.field_names()) - {"pixels", "kind"})
-        if unknown or "pixels" in pixels or "kind" in pixels:
-            raise ValueError(f"novice.pixels: unknown field(s) {unknown or ['pixels']}; it overrides the novice's fields.")
-        self.pixels = pixels
+        for group in ("pixels", "estimate"):
+            overrides = as_group(f"novice.{group}", getattr(self, group))
+            nested = sorted({"pixels", "estimate", "kind"} & set(overrides))
+            unknown = sorted(set(overrides) - set(self.field_names())) + nested
+            if unknown:
+                raise ValueError(f"novice.{group}: unknown field(s) {unknown}; it overrides the novice's other fields.")
+            setattr(self, group, overrides)
 
     def for_pixels(self) -> "GPNoviceConfig":
         """This config with the ``pixels`` overrides applied (what a visual novice uses)."""
@@ -104,6 +111,13 @@ class GPNoviceConfig(GPConfig):
             return dataclasses.replace(self, pixels={}, **overrides)
         except ValueError as err:
             raise ValueError(str(err).replace("novice.", "novice.pixels.", 1)) from None
+
+    def for_estimate(self) -> "GPNoviceConfig":
+        """This config as the state-estimate novice's GP uses it: the ``pixels`` capacity, then ``estimate``."""
+        try:
+            return dataclasses.replace(self, pixels={}, estimate={}, **{"capacity": self.for_pixels().capacity, **self.estimate})
+        except ValueError as err:
+            raise ValueError(str(err).replace("novice.", "novice.estimate.", 1)) from None
 
     def gp_options(self) -> GPConfig:
         """The :class:`GPConfig` part, for ``GPPolicy(config=...)``."""

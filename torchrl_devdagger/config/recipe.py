@@ -215,10 +215,13 @@ class RecipeConfig(ConfigBase):
 
     @property
     def gp_novice(self) -> GPNoviceConfig | None:
-        """The GP novice's config as the run uses it (``novice.pixels`` applied for a visual run), or None."""
+        """The GP novice's config as the run uses it (for a visual run ``novice.pixels`` applied, or for the
+        state-estimate novice ``novice.estimate``), or None."""
         if not isinstance(self.novice, GPNoviceConfig):
             return None
-        return self.novice.for_pixels() if self.env.from_pixels else self.novice
+        if not self.env.from_pixels:
+            return self.novice
+        return self.novice.for_estimate() if self.encoder.objective == "state_estimate" else self.novice.for_pixels()
 
     @property
     def input_key(self) -> str:
