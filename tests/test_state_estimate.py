@@ -172,13 +172,18 @@ def test_encoder_objective_is_checked_and_selects_the_state_estimate_novice():
     # the state novice's GP (linear mean through the origin, fixed units) on the 2-d estimate; novice.pixels' capacity
     assert gp.input_dim == 2 and gp.feature.latent_dim == 2 and gp.mean == "linear" and gp.capacity == 2000
     torch.testing.assert_close(gp.lengthscale[0], torch.tensor([2.0, 4.0], dtype=torch.float64))
+    assert gp.config()["outputscale_lower_bound"] is None and gp.config()["lengthscale_upper_bound"] == 100.0
+    # novice.estimate overrides the state novice's options for this GP only
     tuned = compose("devdagger", ["env.from_pixels=true", "+novice.estimate.outputscale_lower_bound=0.25",
                                   "+novice.estimate.capacity=300"])
     gp = make_learner(tuned["novice"], env=tuned["env"], encoder=tuned["encoder"], task=tuned["task"]).module
     assert gp.config()["outputscale_lower_bound"] == 0.25 and gp.capacity == 300 and gp.mean == "linear"
+    state = compose("devdagger", ["+novice.estimate.outputscale_lower_bound=0.25"])  # the state novice: not applied
+    options = make_learner(state["novice"], env=state["env"], encoder=state["encoder"], task=state["task"]).module.config()
+    assert options["outputscale_lower_bound"] is None and options["lengthscale_upper_bound"] == 100.0
     for override, message in (("outputscale_lower_bound=3.0", "novice.estimate.outputscale_lower_bound=3.0"),
-                              ("ls=3.0", r"novice.estimate: unknown field\(s\) \['ls'\]")):
-        bad = compose("devdagger", ["env.from_pixels=true", f"+novice.estimate.{override}"])
+                              ("+novice.estimate.ls=3.0", r"novice.estimate: unknown field\(s\) \['ls'\]")):
+        bad = compose("devdagger", ["env.from_pixels=true", override if override[0] == "+" else f"+novice.estimate.{override}"])
         with pytest.raises(ValueError, match=message):
             make_learner(bad["novice"], env=bad["env"], encoder=bad["encoder"], task=bad["task"])
     plain = compose("devdagger", ["env.from_pixels=true", "encoder=state_aux"])
