@@ -10,7 +10,7 @@ budgets:                   # expert labels per run, per task: from far below the
   pendulum_swingup: [25, 50, 100, 200]
   mountain_car: [25, 50, 100, 200]
   lunar_lander: [50, 100, 200, 400]
-  cartpole_pixels: [2, 4, 8, 16]   # the state-estimate novice (the default visual novice) needs as few labels as the state one
+  cartpole_pixels: [2, 4, 8, 16]   # the state-estimate novice (the default visual novice); 2, 4, 8 are measured (docs/label_efficiency)
 warmup_fraction: 0.25      # the gated arms' warm-up: this share of the budget (rounded down), the same for each
 seeds: 5                   # training seeds per cell; paired: every arm and budget uses the same seeds
 first_seed: 0
