@@ -60,7 +60,7 @@ def test_every_arm_runs_under_the_budget_with_the_same_warmup_and_the_rate_that_
 def test_the_pixel_task_runs_the_visual_novice_and_leaves_out_the_state_only_ensemble(tmp_path):
     cfg = le.check_config({**BASE, "tasks": ["cartpole_pixels"], "budgets": {"cartpole_pixels": [50]}, "out": str(tmp_path)})
     jobs = le.make_jobs(cfg)
-    assert {j.key.split("/")[1] for j in jobs} == set(le.ARMS) - {"ensemble", "ensemble_random"}
+    assert {j.key.split("/")[1] for j in jobs} == set(le.ARMS) - {"ensemble", "ensemble_random", "ensemble_paced"}
     assert all("env.from_pixels=true" in j.overrides and "task=cartpole" in j.overrides for j in jobs)
     bc = next(j for j in jobs if j.recipe == "bc")
     assert "protocol.visual_bc_demo_steps=50" in bc.overrides

@@ -7,7 +7,7 @@ from tensordict import TensorDict
 
 from builders import recipe_cfg, run_recipe
 from torchrl_devdagger.config import RecipeConfig
-from torchrl_devdagger.dagger import DecisionGate, LabelBudgetGate, PacedGate, UncertaintyGate, WarmupGate
+from torchrl_devdagger.dagger import DecisionGate, LabelBudgetGate, PacedGate, QuantileGate, UncertaintyGate, WarmupGate
 from torchrl_devdagger.factories import make_gate
 
 
@@ -90,6 +90,38 @@ def test_the_decision_gate_paces_its_wrong_action_probability():
                                              batch_size=[1])).query)]
     # the plain rule asks wherever |loc| < 0.64 (21 of the 100 states); paced, 5 of them
     assert 4 <= len(asked) <= 6 and max(abs(a) for a in asked) < 0.64, f"the states nearest the boundary: {asked}"
+
+
+def test_the_quantile_gate_reports_the_log_ratio_of_the_step_it_has_just_decided():
+    gate = QuantileGate(rate=0.1, window=100, min_history=10)
+    assert gate.log_ratio(_std_td(1.0)) is None, "no decision yet: no threshold in force"
+    for value in torch.linspace(0.0, 1.0, 100):
+        gate.decide(_std_td(float(value)))
+    for value in (0.45, 1.8, float("nan")):
+        td = _std_td(value)
+        decision = gate.decide(td)
+        threshold = float(decision.threshold[0])  # the 0.9 quantile of the last 100 stds, about 0.9
+        log_ratio = gate.log_ratio(td)
+        assert bool(log_ratio[0] >= 0) == bool(decision.query[0]), "the plain rule queries iff log_ratio >= 0"
+        if value == value:
+            assert torch.allclose(log_ratio, torch.tensor([value / threshold]).log(), rtol=1e-5)
+        else:
+            assert log_ratio[0] == float("inf"), "a non-finite std queries under the plain rule"
+    assert gate.log_ratio(td) is None, "read once: the next step has its own decision"
+
+
+def test_a_paced_quantile_gate_spreads_a_burst_the_plain_quantile_spends_at_once():
+    # The novice drifts into novel states and its std keeps rising (an MLP ensemble between refits learns nothing
+    # from the labels it gets): each step's std is the largest of the window, so the running quantile asks on all.
+    noise = torch.rand(600, generator=torch.Generator().manual_seed(4)).mul(0.05).tolist()
+    stds = [0.1 + n for n in noise[:300]] + [0.3 + 0.015 * i for i in range(40)] + [0.1 + n for n in noise[340:]]
+    plain = LabelBudgetGate(QuantileGate(rate=0.02, window=200, min_history=10), budget=40)
+    paced = LabelBudgetGate(PacedGate(QuantileGate(rate=0.02, window=200, min_history=10), budget=40, steps=600),
+                            budget=40)
+    plain_q, paced_q = _run(plain, stds), _run(paced, stds)
+    assert sum(plain_q[300:340]) >= 20, f"the plain gate spends its budget in the drift: {sum(plain_q[300:340])}"
+    assert sum(paced_q[300:340]) <= 6, f"paced: a few labels ahead of the schedule at most, got {sum(paced_q[300:340])}"
+    assert sum(paced_q[450:]) >= 5, f"and labels are left for the rest of the run: {sum(paced_q[450:])}"
 
 
 def test_pacing_is_refused_where_it_cannot_work_naming_the_field():

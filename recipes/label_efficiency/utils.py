@@ -30,13 +30,16 @@ ARMS = {
     "quantile": ("devdagger", ("gate=quantile",)),
     "ensemble": ("devdagger", ("novice=ensemble", "gate=quantile", "gate.std=predictive")),  # its spread, budgeted
     "ensemble_random": ("devdagger", ("novice=ensemble", "gate=random")),  # the ensemble's own random control
+    # its spread's running quantile, paced to the budget's schedule (no burst of near-duplicate states between refits)
+    "ensemble_paced": ("devdagger", ("novice=ensemble", "gate=quantile", "gate.std=predictive", "gate.pace=true")),
     "bc": ("bc", ()),
     "dagger": ("dagger", ()),
 }
-GATED = ("uncertainty", "decision", "uncertainty_paced", "decision_paced", "random", "quantile", "ensemble", "ensemble_random")
-RATED = ("random", "quantile", "ensemble", "ensemble_random")
+GATED = ("uncertainty", "decision", "uncertainty_paced", "decision_paced", "random", "quantile", "ensemble",
+         "ensemble_random", "ensemble_paced")
+RATED = ("random", "quantile", "ensemble", "ensemble_random", "ensemble_paced")
 #: arm -> the random gate with the same novice, its paired control beside ``random`` (the GP novice's)
-SAME_NOVICE_RANDOM = {"ensemble": "ensemble_random"}
+SAME_NOVICE_RANDOM = {"ensemble": "ensemble_random", "ensemble_paced": "ensemble_random"}
 #: the calibration report's capture@k figures carried into the table (GP novices only; None for the others)
 CAPTURES = ("capture_at_10", "capture_at_20", "capture_unweighted_at_20", "capture_decision_at_20")
 #: the recipe fields each cell sets: `overrides` may not set them

@@ -30,7 +30,7 @@ GATE_PRIORS = ("total", "latent", None)
 #: Gates with a std and a threshold, which a fleet budget can rank by.
 FLEET_GATES = ("uncertainty", "quantile")
 #: Gates whose threshold a label budget can pace (``gate.pace``).
-PACED_GATES = ("uncertainty", "decision")
+PACED_GATES = ("uncertainty", "decision", "quantile")
 MAX_GATE_WINDOW = 1_000_000  # the quantile gate's history is allocated in full
 
 
@@ -44,8 +44,8 @@ class GateConfig(ConfigBase):
         fleet_budget: with several envs, at most this many queries per collection step (highest std /
             threshold first; ``uncertainty`` and ``quantile`` only); ``null``: no budget.
         pace: spend ``collector.label_budget`` over the run: the gate's threshold is scaled up while it is ahead
-            of the schedule and down while behind (:class:`~torchrl_devdagger.dagger.PacedGate`; ``uncertainty``
-            and ``decision`` only; needs a label budget).
+            of the schedule and down while behind (:class:`~torchrl_devdagger.dagger.PacedGate`; ``uncertainty``,
+            ``decision`` and ``quantile`` only; needs a label budget).
         pace_slack: how far off the schedule (a share of the budget after the warm-up) scales the threshold by e.
         pace_integral: the pacing's integral time constant, a share of the steps after the warm-up (0: none).
     """
@@ -75,8 +75,8 @@ class GateConfig(ConfigBase):
         if self.pace and self.name not in PACED_GATES:
             raise ValueError(
                 f"gate.pace=true is not allowed with gate.name={self.name!r}: pacing scales a gate's threshold, which "
-                f"only the {' and '.join(PACED_GATES)} gates have (gate=random and gate=quantile spend a budget through "
-                "gate.rate); set gate.pace=false."
+                f"only the {', '.join(PACED_GATES)} gates have (gate=random spends a budget through gate.rate); set "
+                "gate.pace=false."
             )
         if self.pace and self.fleet_budget is not None:
             raise ValueError("gate.pace=true with gate.fleet_budget is not supported: set one of them (gate.pace=false "

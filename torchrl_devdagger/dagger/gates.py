@@ -379,6 +379,7 @@ class QuantileGate(Gate):
             )
         self.history: torch.Tensor | None = None  # [window, num_envs], nan where empty or non-finite
         self.count = 0  # calls written to the history
+        self._last: tuple[torch.Tensor, torch.Tensor] | None = None  # the last decision's values and threshold
 
     def _history_for(self, values: torch.Tensor) -> torch.Tensor:
         history = self.history
@@ -402,8 +403,25 @@ class QuantileGate(Gate):
             query = self._constant(tensordict, True)
             return GateDecision(query, query, self._no_threshold(tensordict))
         threshold = torch.nanquantile(history, 1.0 - self.rate)
+        self._last = (values, threshold)
         query = ~finite | (values >= threshold)
         return GateDecision(query, query, threshold.to(torch.get_default_dtype()).expand(tensordict.batch_size))
+
+    def log_ratio(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        """``log(std / threshold)`` of the step :meth:`decide` has just seen (its largest std over action dims):
+        ``>= 0`` where the plain rule queries, ``+inf`` for a non-finite std; ``None`` while no threshold is in force
+        (the history still filling, or no std), where the plain rule queries whatever the std.
+
+        For :class:`~torchrl_devdagger.dagger.PacedGate` (``gate.pace=true``), which calls it right after
+        :meth:`decide` on the same step: the values and threshold are the ones that call computed, not recomputed.
+        """
+        last, self._last = self._last, None
+        if last is None or tensordict.get(self.std_key, None) is None:
+            return None
+        values, threshold = last
+        ratio = values.log() - threshold.log()
+        ratio = torch.where(values >= threshold, ratio.clamp_min(0.0).nan_to_num(0.0), ratio.nan_to_num(-math.inf))
+        return torch.where(torch.isfinite(values), ratio, math.inf).to(torch.get_default_dtype())
 
     def state_dict(self) -> dict[str, Any]:
         return {"history": None if self.history is None else self.history.clone(), "count": self.count}
