@@ -95,6 +95,8 @@ def test_the_decision_gate_paces_its_wrong_action_probability():
 def test_the_quantile_gate_reports_the_log_ratio_of_the_step_it_has_just_decided():
     gate = QuantileGate(rate=0.1, window=100, min_history=10)
     assert gate.log_ratio(_std_td(1.0)) is None, "no decision yet: no threshold in force"
+    gate.decide(_std_td(1.0))
+    assert gate.log_ratio(_std_td(1.0)) is None, "the history still filling: no threshold in force"
     for value in torch.linspace(0.0, 1.0, 100):
         gate.decide(_std_td(float(value)))
     for value in (0.45, 1.8, float("nan")):

@@ -389,6 +389,7 @@ class QuantileGate(Gate):
         return history
 
     def decide(self, tensordict: TensorDictBase) -> GateDecision:
+        self._last = None  # log_ratio reads this call's values and threshold, or none
         std = tensordict.get(self.std_key, None)
         if std is None:
             query = self._constant(tensordict, True)
