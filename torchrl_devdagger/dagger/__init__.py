@@ -2,6 +2,7 @@
 from torchrl_devdagger.dagger.checkpoint import CheckpointError, can_snapshot, load_checkpoint, save_checkpoint
 from torchrl_devdagger.dagger.budget import LabelBudgetGate, split_budget
 from torchrl_devdagger.dagger.paced import PacedGate
+from torchrl_devdagger.dagger.fleet import FleetGate
 from torchrl_devdagger.dagger.decision_gate import DecisionGate, wrong_action_probability
 from torchrl_devdagger.dagger.collectors import (
     BACKENDS,
@@ -16,7 +17,6 @@ from torchrl_devdagger.dagger.gate_registry import GATES, make_gate
 from torchrl_devdagger.dagger.gates import (
     AlwaysQuery,
     BetaMixtureGate,
-    FleetGate,
     Gate,
     GateDecision,
     NeverQuery,
