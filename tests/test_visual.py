@@ -22,8 +22,11 @@ def test_env_config_reads_the_pixel_fields_and_refuses_unknown_ones():
     assert EnvConfig.from_dict(None).env_kwargs() == {"from_pixels": False, "on_nonfinite": "raise"}
     opts = EnvConfig.from_dict({"from_pixels": True, "frame_size": 32, "frames": 3, "crop": [140, 0, 200, 600]}).env_kwargs()
     assert opts == {"from_pixels": True, "frame_size": 32, "frames": 3, "crop": (140, 0, 200, 600),
-                    "renderer": "gymnasium", "on_nonfinite": "raise"}
+                    "renderer": "gymnasium", "previous_action": False, "on_nonfinite": "raise"}
     assert EnvConfig.from_dict({"from_pixels": True, "frames": 3}).pixel_shape == (9, 64, 64)
+    planes = EnvConfig.from_dict({"from_pixels": True, "frames": 3, "previous_action": True})
+    assert planes.novice_pixel_shape(2) == (11, 64, 64) and planes.pixel_shape == (9, 64, 64)
+    assert EnvConfig.from_dict({"from_pixels": True}).novice_pixel_shape(2) == (6, 64, 64)
     with pytest.raises(ValueError, match="env.name.*task"):  # the env is the task's now
         EnvConfig.from_dict({"name": "CartPole-v1"})
     assert EnvConfig.from_dict({"from_pixels": True, "renderer": "fast"}).env_kwargs()["renderer"] == "fast"

@@ -48,7 +48,7 @@ from torchrl_devdagger.dagger import (
     split_budget,
     make_gate as build_gate,
 )
-from torchrl_devdagger.envs import make_cartpole_env
+from torchrl_devdagger.envs import make_cartpole_env, mirror_action_planes
 from torchrl_devdagger.envs.interface import TaskInterface, probe_task
 from torchrl_devdagger.envs.task_env import locate, make_gym_env, make_user_env
 from torchrl_devdagger.experts import RetryingExpert, make_expert as build_expert
@@ -160,14 +160,16 @@ def make_feature(name: Any) -> FeatureScaling | None:
     return FeatureScaling(indices, scales)
 
 
-def make_pixel_encoder(cfg: EncoderConfig | Mapping | None, env: EnvConfig, state_dim: int = 2) -> PixelEncoder:
+def make_pixel_encoder(cfg: EncoderConfig | Mapping | None, env: EnvConfig, state_dim: int = 2,
+                       action_planes: int = 1) -> PixelEncoder:
     """The CNN of a visual novice (the ``encoder`` group) for the frames of ``env``; ``state_dim``: the size of the
-    state-regression head's target (used when ``encoder.state_weight > 0``)."""
+    state-regression head's target (used when ``encoder.state_weight > 0``); ``action_planes``: the entries of the
+    env's action, the planes ``env.previous_action`` appends (``TaskInterface.action_size``)."""
     cfg = EncoderConfig.from_dict(cfg)
     check_encoder_frames(cfg, env)
     return PixelEncoder(
         cfg.latent_dim,
-        in_channels=env.pixel_shape[0],
+        in_channels=env.novice_pixel_shape(action_planes)[0],
         image_size=env.frame_size,
         blocks=cfg.blocks,
         channels=cfg.channels,
@@ -225,6 +227,9 @@ def make_learner(
     mirror = getattr(novice, "mirror", None)
     mirror = bool(task.symmetry is not None if mirror is None else mirror)
     state_feature = make_feature(features)
+    planes = interface.action_size
+    pixel_shape = env.novice_pixel_shape(planes)
+    mirror_frames = mirror_action_planes(planes) if env.previous_action else flip_width
 
     def state_inputs() -> tuple[Any, int]:
         dim = state_feature.out_features if state_feature is not None else int(interface.obs_shape[-1])
@@ -246,7 +251,7 @@ def make_learner(
                 f"on the estimated state; novice.kind={novice.kind!r} trains its encoder with the novice."
             )
         if pixels:
-            feature = make_pixel_encoder(encoder, env, aux_dim)
+            feature = make_pixel_encoder(encoder, env, aux_dim, planes)
             input_dim = feature.latent_dim
         else:
             feature, input_dim = state_inputs()
@@ -257,19 +262,19 @@ def make_learner(
     encoder = EncoderConfig.from_dict(encoder)
     if pixels and encoder.objective == "state_estimate":
         return _state_estimate_learner(novice, env, encoder, state_feature, int(interface.obs_shape[-1]), mapping,
-                                       action_dim, mirror, device, seed)
+                                       action_dim, mirror, device, seed, planes)
     gp_cfg = novice.for_pixels() if pixels else novice
     learner_options: dict[str, Any] = {}
     if pixels:
-        check_gp_buffers(gp_cfg, env)
-        feature = make_pixel_encoder(encoder, env, aux_dim)
-        input_dim, obs_shape = feature.latent_dim, env.pixel_shape
+        check_gp_buffers(gp_cfg, env, planes)
+        feature = make_pixel_encoder(encoder, env, aux_dim, planes)
+        input_dim, obs_shape = feature.latent_dim, pixel_shape
         if encoder.state_weight > 0:
             learner_options.update(aux_key="observation", aux_transform=state_feature)
         if encoder.ssl_weight > 0:
             learner_options["pairs_key"] = ("next", "pixels")
         learner_options.update(
-            mirror_inputs=flip_width, train_feature=encoder.train_feature, feature_growth=encoder.feature_growth,
+            mirror_inputs=mirror_frames, train_feature=encoder.train_feature, feature_growth=encoder.feature_growth,
             feature_fit_options=encoder.fit_options().to_dict(),
         )
     else:
@@ -288,16 +293,16 @@ def _float64(state):
 
 def _state_estimate_learner(novice: GPNoviceConfig, env: EnvConfig, encoder: EncoderConfig, state_feature,
                             obs_dim: int, mapping: str, action_dim: int, mirror: bool, device,
-                            seed: int) -> StateEstimateLearner:
+                            seed: int, planes: int) -> StateEstimateLearner:
     """The GP on the state a CNN estimates from the frames (``encoder.objective=state_estimate``): the state
     novice's GP options (``novice.pixels`` gives only the capacity; ``novice.estimate`` overrides them) on the encoder's estimate of the task's
     state feature (without one, of the whole state observation)."""
     state_dim = state_feature.out_features if state_feature is not None else obs_dim
     gp_cfg = novice.for_estimate()
-    check_gp_buffers(gp_cfg, env)
-    feature = make_pixel_encoder(dataclasses.replace(encoder, latent_dim=state_dim, state_weight=0.0), env)
+    check_gp_buffers(gp_cfg, env, planes)
+    feature = make_pixel_encoder(dataclasses.replace(encoder, latent_dim=state_dim, state_weight=0.0), env, action_planes=planes)
     gp = GPPolicy(
-        state_dim, action_dim, in_keys=["pixels"], feature=feature, obs_shape=env.pixel_shape, device=device,
+        state_dim, action_dim, in_keys=["pixels"], feature=feature, obs_shape=env.novice_pixel_shape(planes), device=device,
         config=gp_cfg.gp_options().replace(action_mapping=mapping),
     )
     return StateEstimateLearner(
@@ -305,6 +310,7 @@ def _state_estimate_learner(novice: GPNoviceConfig, env: EnvConfig, encoder: Enc
         **encoder.estimator_schedule(),
         seed=seed, train_feature=encoder.train_feature, feature_growth=encoder.feature_growth,
         condition_online=gp_cfg.condition_online, mirror=mirror,
+        mirror_inputs=mirror_action_planes(planes) if env.previous_action else flip_width,
     )
 
 
@@ -374,7 +380,8 @@ def make_task_env(
     if task.is_cartpole:
         return make_cartpole_env(continuous=task.continuous_cartpole, **options, **{
             k: v for k, v in env.env_kwargs().items() if k != "on_nonfinite"})
-    pixels = dict(from_pixels=env.from_pixels, frame_size=env.frame_size, frames=env.frames)
+    pixels = dict(from_pixels=env.from_pixels, frame_size=env.frame_size, frames=env.frames,
+                  previous_action=env.previous_action)
     if task.custom_env:
         kwargs = {k: v for k, v in task.env.items() if k != "_target_"}
         return make_user_env(task.env["_target_"], factory_kwargs=kwargs, **pixels, **options)

@@ -41,6 +41,8 @@ class EnvConfig(ConfigBase):
         crop: ``null`` (the whole frame), ``cart`` (the band holding the cart and pole) or ``[top, left, height, width]``
             (cart-pole only).
         renderer: ``gymnasium`` (its pygame renderer) or ``fast`` (torch, drawn from the cart-pole state).
+        previous_action: from pixels, the action executed on the last step is appended to the frames as
+            constant planes (one per action entry; ``PreviousActionPlanes``): the push two frames do not show.
         on_nonfinite: a nan/inf state: ``raise`` (stop, naming the step) or ``skip_episode``.
         device: where the env runs (``null``: the CPU).
     """
@@ -52,6 +54,7 @@ class EnvConfig(ConfigBase):
     frames: int = 2
     crop: Any = None
     renderer: str = "gymnasium"
+    previous_action: bool = False
     on_nonfinite: str = "raise"
     device: Optional[str] = None
 
@@ -67,6 +70,7 @@ class EnvConfig(ConfigBase):
         elif self.crop is not None and self.crop != "cart":
             raise ValueError(f"{name('crop')}={self.crop!r} is not allowed: null, 'cart' or [top, left, height, width].")
         self.renderer = check_choice(name("renderer"), self.renderer, RENDERERS)
+        self.previous_action = check_bool(name("previous_action"), self.previous_action)
         if self.device is not None:
             self.device = check_device(name("device"), self.device)
         if self.on_nonfinite not in NONFINITE_MODES:
@@ -88,14 +92,21 @@ class EnvConfig(ConfigBase):
 
     @property
     def pixel_shape(self) -> tuple[int, ...]:
-        """The shape of the stacked frames a visual novice reads (``"pixels"``)."""
+        """The shape of the stacked frames (``"pixels"``), without action planes: see :meth:`novice_pixel_shape`."""
         return (3 * self.frames, self.frame_size, self.frame_size)
+
+    def novice_pixel_shape(self, action_planes: int) -> tuple[int, ...]:
+        """The shape of ``"pixels"`` a visual novice reads: the stacked frames, and ``action_planes`` planes more
+        with ``previous_action`` (one per entry of the env's action, ``envs.action_plane_count``)."""
+        extra = int(action_planes) if self.previous_action else 0
+        return (3 * self.frames + extra, self.frame_size, self.frame_size)
 
     def env_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of :func:`~torchrl_devdagger.envs.make_cartpole_env` this group sets."""
         kwargs: dict[str, Any] = {"from_pixels": self.from_pixels}
         if self.from_pixels:
-            kwargs.update(frame_size=self.frame_size, frames=self.frames, crop=self.crop, renderer=self.renderer)
+            kwargs.update(frame_size=self.frame_size, frames=self.frames, crop=self.crop, renderer=self.renderer,
+                          previous_action=self.previous_action)
         kwargs["on_nonfinite"] = self.on_nonfinite
         if self.device is not None:
             kwargs["device"] = self.device

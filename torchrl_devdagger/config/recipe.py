@@ -66,12 +66,14 @@ def check_encoder_frames(encoder: EncoderConfig, env: EnvConfig) -> None:
         )
 
 
-def check_gp_buffers(gp: GPNoviceConfig, env: EnvConfig) -> None:
-    """Refuses a visual GP novice whose frame buffers (allocated in full) would exceed 32 GiB."""
-    size = gp.capacity * math.prod(env.pixel_shape) * 4
+def check_gp_buffers(gp: GPNoviceConfig, env: EnvConfig, action_planes: int = 1) -> None:
+    """Refuses a visual GP novice whose frame buffers (allocated in full) would exceed 32 GiB (``action_planes``:
+    the planes ``env.previous_action`` adds)."""
+    shape = env.novice_pixel_shape(action_planes)
+    size = gp.capacity * math.prod(shape) * 4
     if size > MAX_GP_BUFFER_BYTES:
         raise ValueError(
-            f"novice.capacity={gp.capacity} frame stacks of shape {env.pixel_shape} (env.frames={env.frames}, "
+            f"novice.capacity={gp.capacity} frame stacks of shape {shape} (env.frames={env.frames}, "
             f"env.frame_size={env.frame_size}) need {size / 2**30:.1f} GiB of GP buffers, more than "
             f"{MAX_GP_BUFFER_BYTES / 2**30:.0f} GiB (allocated in full at construction): lower novice.pixels.capacity, "
             "env.frame_size or env.frames."

@@ -108,7 +108,9 @@ class StateEstimateLearner(GPLearner):
         seed (int): seed of the estimator's mini-batch order (one stream per encoder fit, so a
             resumed run draws what the uninterrupted one did).
         **kwargs: :class:`~torchrl_devdagger.dagger.GPLearner`'s (``condition_online``, ``mirror``,
-            ``train_feature``, ``feature_growth``); ``mirror_inputs`` defaults to :func:`flip_width`.
+            ``train_feature``, ``feature_growth``); ``mirror_inputs`` (the frames' mirror, for the GP's labels and
+            the estimator's frames) defaults to :func:`flip_width`
+            (:func:`~torchrl_devdagger.envs.mirror_action_planes` for frames with action planes).
 
     Examples:
         >>> import torch
@@ -179,7 +181,7 @@ class StateEstimateLearner(GPLearner):
         if len(self.store) > 0 and self._estimator_due():
             frames, targets = self.store.data()
             if self.mirror:
-                frames, targets = torch.cat([frames, flip_width(frames)]), torch.cat([targets, -targets])
+                frames, targets = torch.cat([frames, self.mirror_inputs(frames)]), torch.cat([targets, -targets])
             generator = torch.Generator().manual_seed(self.seed * 100_003 + self._estimator_fits)
             options = dict(self.estimator_options)
             owed = math.ceil(self.steps_per_frame * self.store.seen) - self._estimator_steps

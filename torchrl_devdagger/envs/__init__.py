@@ -1,4 +1,5 @@
 """Environments and env transforms: cart-pole from states or from stacked frames."""
+from torchrl_devdagger.envs.action_planes import PreviousActionPlanes, action_plane_count, mirror_action_planes
 from torchrl_devdagger.envs.cartpole import ENV_NAMES, RENDERERS, make_cartpole_env, make_env
 from torchrl_devdagger.envs.continuous_cartpole import (
     CONTINUOUS_CARTPOLE_ID,
@@ -20,12 +21,15 @@ __all__ = [
     "NONFINITE_MODES",
     "NonFiniteGuard",
     "NonFiniteObservationError",
+    "PreviousActionPlanes",
     "RENDERERS",
     "RandomActionTransform",
     "RenderFrames",
     "ResizeFrames",
+    "action_plane_count",
     "make_cartpole_env",
     "make_env",
+    "mirror_action_planes",
     "register_continuous_cartpole",
     "render_cartpole",
 ]

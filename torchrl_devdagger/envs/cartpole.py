@@ -10,8 +10,9 @@ from torchrl.data import Categorical, OneHot
 from torchrl.envs import Compose, StepCounter, TransformedEnv
 from torchrl.envs import GymEnv as _TorchRLGymEnv
 
-from torchrl_devdagger._validation import check_choice, check_int, check_probability
+from torchrl_devdagger._validation import check_bool, check_choice, check_int, check_probability
 from torchrl_devdagger.config.env import RENDERERS  # the renderers the env group takes
+from torchrl_devdagger.envs.action_planes import PreviousActionPlanes
 from torchrl_devdagger.envs.continuous_cartpole import CONTINUOUS_CARTPOLE_ID, register
 from torchrl_devdagger.envs.fast_render import RenderFrames, check_crop
 from torchrl_devdagger.envs.finite import NONFINITE_MODES, NonFiniteGuard
@@ -41,6 +42,7 @@ _OPTIONS = (
     "renderer",
     "random_action_prob",
     "continuous",
+    "previous_action",
     "on_nonfinite",
     "seed",
     "device",
@@ -76,6 +78,7 @@ def make_cartpole_env(
     renderer: str = "gymnasium",
     random_action_prob: float = 0.0,
     continuous: bool = False,
+    previous_action: bool = False,
     on_nonfinite: str = "raise",
     seed: int | None = None,
     device: torch.device | str | None = None,
@@ -110,6 +113,10 @@ def make_cartpole_env(
         random_action_prob (float): probability that the executed action is replaced by a
             uniform random one (the paper's evaluation noise is 0.2).
         continuous (bool): continuous-force variant instead of the discrete one.
+        previous_action (bool): with ``from_pixels``, append the action executed on the last step
+            (after the noise) as a constant plane to ``"pixels"``
+            (:class:`~torchrl_devdagger.envs.action_planes.PreviousActionPlanes`): ``[3 * frames + 1,
+            frame_size, frame_size]``; 0.5 on a reset.
         on_nonfinite (str): what a nan or inf in the state does
             (:class:`~torchrl_devdagger.envs.finite.NonFiniteGuard`, always on): ``"raise"``
             (default) stops with a :class:`~torchrl_devdagger.envs.finite.NonFiniteObservationError`
@@ -148,6 +155,7 @@ def make_cartpole_env(
     frames = check_int("frames", frames, minimum=1)
     random_action_prob = check_probability("random_action_prob", random_action_prob)
     on_nonfinite = check_choice("on_nonfinite", on_nonfinite, NONFINITE_MODES)
+    previous_action = check_bool("previous_action", previous_action)
     if isinstance(crop, str):
         check_choice("crop", crop, ("cart",))
         crop = CART_CROP
@@ -187,6 +195,8 @@ def make_cartpole_env(
         transforms.append(RandomActionTransform(random_action_prob, seed=seed))
     if not (from_pixels and renderer == "fast"):
         transforms.append(guard)
+    if from_pixels and previous_action:  # last: it reads the executed action, after the noise
+        transforms.append(PreviousActionPlanes(in_keys=["pixels"]))
     env = TransformedEnv(base_env, Compose(*transforms))
     if seed is not None:
         env.set_seed(seed)

@@ -30,6 +30,7 @@ class TaskInterface:
         action_dim: the novice's outputs.
         num_actions: the number of actions of a categorical action, else ``None``.
         expert_key: the entry the expert's label is read from (``"expert_action"``, or ``"action"``).
+        action_size: the entries of one env action (1 for a categorical one): the planes ``env.previous_action`` adds.
     """
 
     obs_shape: tuple[int, ...]
@@ -39,6 +40,7 @@ class TaskInterface:
     action_dim: int
     num_actions: int | None
     expert_key: str
+    action_size: int = 1
 
 
 def _entry_shape(td: TensorDictBase, key) -> tuple[int, ...]:
@@ -112,7 +114,8 @@ def probe_task(env: EnvBase, expert, in_keys: Sequence[str] = ("observation",), 
                 f"{action_shape}: write a label of shape ({size},), the action itself."
             )
         mapping, action_dim = "identity", size
-    return TaskInterface(obs_shape, state_shape, label_shape, mapping, action_dim, num_actions, key)
+    action_size = 1 if categorical else max(1, action_dim)
+    return TaskInterface(obs_shape, state_shape, label_shape, mapping, action_dim, num_actions, key, action_size)
 
 
 def _concat_shape(shapes: list[tuple[int, ...]], keys: Sequence[str]) -> tuple[int, ...]:

@@ -12,7 +12,8 @@ from typing import Any
 import torch
 from torchrl.envs import Compose, EnvBase, StepCounter, TransformedEnv
 
-from torchrl_devdagger._validation import check_choice, check_int, check_probability
+from torchrl_devdagger._validation import check_bool, check_choice, check_int, check_probability
+from torchrl_devdagger.envs.action_planes import PreviousActionPlanes
 from torchrl_devdagger.envs.cartpole import GymEnv
 from torchrl_devdagger.envs.finite import NONFINITE_MODES, NonFiniteGuard
 from torchrl_devdagger.envs.pixels import CatFrames, ResizeFrames
@@ -52,7 +53,8 @@ def find_step_counter(env: EnvBase) -> StepCounter | None:
 
 
 def _wrap(base: EnvBase, *, max_steps: int, from_pixels: bool, frame_size: int, frames: int, random_action_prob: float,
-          on_nonfinite: str, seed: int | None, state_key: str = "observation") -> TransformedEnv:
+          on_nonfinite: str, seed: int | None, state_key: str = "observation",
+          previous_action: bool = False) -> TransformedEnv:
     env = base if isinstance(base, TransformedEnv) else TransformedEnv(base)
     transforms = []
     if find_step_counter(env) is None:
@@ -68,6 +70,8 @@ def _wrap(base: EnvBase, *, max_steps: int, from_pixels: bool, frame_size: int, 
         transforms.append(RandomActionTransform(random_action_prob, seed=seed))
     if state_key in env.observation_spec.keys(True):
         transforms.append(NonFiniteGuard(in_keys=(state_key,), on_nonfinite=on_nonfinite))
+    if from_pixels and check_bool("previous_action", previous_action):  # last: it reads the executed action
+        transforms.append(PreviousActionPlanes(in_keys=["pixels"]))
     for t in transforms:
         env.append_transform(t)
     if seed is not None:
@@ -88,6 +92,7 @@ def make_gym_env(
     from_pixels: bool = False,
     frame_size: int = 64,
     frames: int = 2,
+    previous_action: bool = False,
     random_action_prob: float = 0.0,
     on_nonfinite: str = "raise",
     seed: int | None = None,
@@ -107,6 +112,8 @@ def make_gym_env(
         from_pixels (bool): add the stacked ``"pixels"`` entry.
         frame_size (int): side of the frames.
         frames (int): frames stacked.
+        previous_action (bool): with ``from_pixels``, append the last executed action as constant planes to
+            ``"pixels"`` (:class:`~torchrl_devdagger.envs.action_planes.PreviousActionPlanes`).
         random_action_prob (float): how often a uniform random action replaces the policy's.
         on_nonfinite (str): ``"raise"`` or ``"skip_episode"`` at a nan/inf state.
         seed (int, optional): seeds the env and the noise.
@@ -124,7 +131,8 @@ def make_gym_env(
     base = GymEnv(env_id, from_pixels=bool(from_pixels), pixels_only=False, categorical_action_encoding=True,
                   max_episode_steps=max_steps, device=device, **kwargs)
     return _wrap(base, max_steps=max_steps, from_pixels=from_pixels, frame_size=frame_size, frames=frames,
-                 random_action_prob=random_action_prob, on_nonfinite=on_nonfinite, seed=seed)
+                 random_action_prob=random_action_prob, on_nonfinite=on_nonfinite, seed=seed,
+                 previous_action=previous_action)
 
 
 def make_user_env(
@@ -134,6 +142,7 @@ def make_user_env(
     from_pixels: bool = False,
     frame_size: int = 64,
     frames: int = 2,
+    previous_action: bool = False,
     random_action_prob: float = 0.0,
     on_nonfinite: str = "raise",
     seed: int | None = None,
@@ -159,4 +168,5 @@ def make_user_env(
             "torchrl.envs.GymEnv(...), a TransformedEnv or your own EnvBase subclass)."
         )
     return _wrap(env, max_steps=max_steps, from_pixels=from_pixels, frame_size=frame_size, frames=frames,
-                 random_action_prob=random_action_prob, on_nonfinite=on_nonfinite, seed=seed)
+                 random_action_prob=random_action_prob, on_nonfinite=on_nonfinite, seed=seed,
+                 previous_action=previous_action)
