@@ -28,6 +28,8 @@ ARMS = {
     "decision_paced": ("devdagger", ("gate=decision", "gate.pace=true")),
     "random": ("devdagger", ("gate=random",)),
     "quantile": ("devdagger", ("gate=quantile",)),
+    # the GP's std over its running quantile, paced: a score without the scale that a collapsed outputscale takes away
+    "quantile_paced": ("devdagger", ("gate=quantile", "gate.pace=true")),
     "ensemble": ("devdagger", ("novice=ensemble", "gate=quantile", "gate.std=predictive")),  # its spread, budgeted
     "ensemble_random": ("devdagger", ("novice=ensemble", "gate=random")),  # the ensemble's own random control
     # its spread's running quantile, paced to the budget's schedule (no burst of near-duplicate states between refits)
@@ -35,9 +37,9 @@ ARMS = {
     "bc": ("bc", ()),
     "dagger": ("dagger", ()),
 }
-GATED = ("uncertainty", "decision", "uncertainty_paced", "decision_paced", "random", "quantile", "ensemble",
-         "ensemble_random", "ensemble_paced")
-RATED = ("random", "quantile", "ensemble", "ensemble_random", "ensemble_paced")
+GATED = ("uncertainty", "decision", "uncertainty_paced", "decision_paced", "random", "quantile", "quantile_paced",
+         "ensemble", "ensemble_random", "ensemble_paced")
+RATED = ("random", "quantile", "quantile_paced", "ensemble", "ensemble_random", "ensemble_paced")
 #: arm -> the random gate with the same novice, its paired control beside ``random`` (the GP novice's)
 SAME_NOVICE_RANDOM = {"ensemble": "ensemble_random", "ensemble_paced": "ensemble_random"}
 #: the calibration report's capture@k figures carried into the table (GP novices only; None for the others)
