@@ -4,7 +4,7 @@
 #   python recipes/label_efficiency/label_efficiency.py tasks=[cartpole] seeds=3
 #   python recipes/label_efficiency/label_efficiency.py quick=true out=outputs/label_efficiency_quick   # smoke run
 tasks: [cartpole, pendulum_swingup, mountain_car, lunar_lander]   # task configs (recipes/conf/task), or cartpole_pixels (the visual novice); cart-pole runs the paper protocol
-arms: [uncertainty, decision, uncertainty_paced, decision_paced, random, quantile, quantile_paced, ensemble, ensemble_random, ensemble_paced, bc, dagger]   # utils.ARMS
+arms: [uncertainty, decision, uncertainty_paced, decision_paced, random, quantile, ensemble, ensemble_random, ensemble_paced, bc, dagger]   # utils.ARMS
 budgets:                   # expert labels per run, per task: from far below the expert to at it
   cartpole: [2, 4, 8, 16]
   pendulum_swingup: [25, 50, 100, 200]
