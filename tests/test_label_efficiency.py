@@ -107,7 +107,7 @@ def test_the_paired_difference_against_random_is_signed_and_has_an_interval():
 def test_the_quick_benchmark_runs_every_arm_from_the_command_line(tmp_path):
     out = tmp_path / "le"
     proc = subprocess.run([sys.executable, str(REPO / "recipes/label_efficiency/label_efficiency.py"), "quick=true",
-                           "tasks=[cartpole]", "workers=2", f"out={out}"], cwd=REPO, capture_output=True, text=True, timeout=600,
+                           "tasks=[cartpole]", f"arms=[{','.join(le.ARMS)}]", "workers=2", f"out={out}"], cwd=REPO, capture_output=True, text=True, timeout=600,
                           env={**os.environ, "SDL_VIDEODRIVER": "dummy"})
     assert proc.returncode == 0, proc.stderr[-3000:]
     with open(out / "label_efficiency.csv") as f:
