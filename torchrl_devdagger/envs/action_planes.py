@@ -71,16 +71,28 @@ class PreviousActionPlanes(Transform):
         in_keys = ["pixels"] if in_keys is None else list(in_keys)
         super().__init__(in_keys=in_keys, out_keys=in_keys)
         self.action_key = action_key
+        self._range: tuple[torch.Tensor, torch.Tensor] | None = None  # (low, 1 / (high - low)), read once
+
+    def set_container(self, container) -> None:
+        self._range = None  # another env: another action spec
+        super().set_container(container)
+
+    def reset_parent(self) -> None:
+        self._range = None
+        super().reset_parent()
 
     def _action_range(self, device) -> tuple[torch.Tensor, torch.Tensor]:
-        spec = self.parent.full_action_spec[self.action_key]
-        k = action_plane_count(spec)
-        if isinstance(spec, Categorical):
-            low, high = torch.zeros(k), torch.full((k,), float(max(int(spec.space.n) - 1, 1)))
-        else:
-            low = spec.space.low.reshape(-1).to(torch.float32).expand(k)
-            high = spec.space.high.reshape(-1).to(torch.float32).expand(k)
-        return low.to(device), high.to(device)
+        """``(low, 1 / (high - low))`` ``[k]`` of the parent's action spec, computed on the first step."""
+        if self._range is None or self._range[0].device != torch.device(device):
+            spec = self.parent.full_action_spec[self.action_key]
+            k = action_plane_count(spec)
+            if isinstance(spec, Categorical):
+                low, high = torch.zeros(k), torch.full((k,), float(max(int(spec.space.n) - 1, 1)))
+            else:
+                low = spec.space.low.reshape(-1).to(torch.float32).expand(k)
+                high = spec.space.high.reshape(-1).to(torch.float32).expand(k)
+            self._range = (low.to(device), (1.0 / (high - low).clamp_min(1e-12)).to(device))
+        return self._range
 
     def _planes(self, frames: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
         """``frames`` ``[*b, C, H, W]`` with ``values`` ``[*b, k]`` appended as ``k`` constant planes."""
@@ -92,8 +104,8 @@ class PreviousActionPlanes(Transform):
         batch = next_tensordict.batch_size
         for key in self.in_keys:
             frames = next_tensordict.get(key)
-            low, high = self._action_range(frames.device)
-            values = ((action.to(torch.float32).reshape(*batch, -1) - low) / (high - low).clamp_min(1e-12)).clamp(0, 1)
+            low, inv_span = self._action_range(frames.device)
+            values = ((action.to(torch.float32).reshape(*batch, -1) - low) * inv_span).clamp(0, 1)
             next_tensordict.set(key, self._planes(frames, values))
         return next_tensordict
 
