@@ -262,7 +262,7 @@ def make_learner(
     encoder = EncoderConfig.from_dict(encoder)
     if pixels and encoder.objective == "state_estimate":
         return _state_estimate_learner(novice, env, encoder, state_feature, int(interface.obs_shape[-1]), mapping,
-                                       action_dim, mirror, device, seed, planes)
+                                       action_dim, mirror, device, seed, planes, pixel_shape, mirror_frames)
     gp_cfg = novice.for_pixels() if pixels else novice
     learner_options: dict[str, Any] = {}
     if pixels:
@@ -293,7 +293,8 @@ def _float64(state):
 
 def _state_estimate_learner(novice: GPNoviceConfig, env: EnvConfig, encoder: EncoderConfig, state_feature,
                             obs_dim: int, mapping: str, action_dim: int, mirror: bool, device,
-                            seed: int, planes: int) -> StateEstimateLearner:
+                            seed: int, planes: int, pixel_shape: tuple[int, ...],
+                            mirror_frames: Callable) -> StateEstimateLearner:
     """The GP on the state a CNN estimates from the frames (``encoder.objective=state_estimate``): the state
     novice's GP options (``novice.pixels`` gives only the capacity; ``novice.estimate`` overrides them) on the encoder's estimate of the task's
     state feature (without one, of the whole state observation)."""
@@ -302,7 +303,7 @@ def _state_estimate_learner(novice: GPNoviceConfig, env: EnvConfig, encoder: Enc
     check_gp_buffers(gp_cfg, env, planes)
     feature = make_pixel_encoder(dataclasses.replace(encoder, latent_dim=state_dim, state_weight=0.0), env, action_planes=planes)
     gp = GPPolicy(
-        state_dim, action_dim, in_keys=["pixels"], feature=feature, obs_shape=env.novice_pixel_shape(planes), device=device,
+        state_dim, action_dim, in_keys=["pixels"], feature=feature, obs_shape=pixel_shape, device=device,
         config=gp_cfg.gp_options().replace(action_mapping=mapping),
     )
     return StateEstimateLearner(
@@ -310,7 +311,7 @@ def _state_estimate_learner(novice: GPNoviceConfig, env: EnvConfig, encoder: Enc
         **encoder.estimator_schedule(),
         seed=seed, train_feature=encoder.train_feature, feature_growth=encoder.feature_growth,
         condition_online=gp_cfg.condition_online, mirror=mirror,
-        mirror_inputs=mirror_action_planes(planes) if env.previous_action else flip_width,
+        mirror_inputs=mirror_frames,
     )
 
 
