@@ -16,6 +16,7 @@ from torch import nn
 
 import torchrl_devdagger.modules.gp.fitting as gp_fitting_mod
 import torchrl_devdagger.modules.gp.model as gp_model_mod
+from torchrl_devdagger.modules.gp.fitting import collapsed_outputs
 from torchrl_devdagger.modules.gp.standardization import rescale_hyperparameters
 from torchrl_devdagger.modules.gp.training_set import training_features
 from torchrl_devdagger.modules import (
@@ -347,6 +348,68 @@ def test_an_outputscale_floor_keeps_the_latent_std_where_a_linear_mean_explains_
     for bad in (1.0, 0.0, -1.0):
         with pytest.raises(ValueError, match="outputscale_lower_bound"):
             GPPolicy(2, outputscale_lower_bound=bad)
+
+
+def _collapsing_data():
+    """Three points a linear mean explains, then 300 of a curved output 0 and a linear output 1."""
+    g = torch.Generator().manual_seed(0)
+    X = (torch.rand(300, 3, generator=g, dtype=F64) * 4 - 2)
+    Y = torch.stack([torch.sin(3 * X[:, 0]) + X[:, 1], 0.5 * X[:, 2]], -1)
+    return X, Y
+
+
+def test_restart_collapsed_re_fits_an_output_a_warm_start_left_explaining_everything_as_noise():
+    X, Y = _collapsing_data()
+    fits = {}
+    for restart in (False, True):
+        p = GPPolicy(3, 2, mean="linear", restart_collapsed=restart)
+        p.set_data(X[:3], Y[:3])
+        assert p.fit().success
+        assert collapsed_outputs(p.gp).all()  # three points: the linear mean explains them, the signal goes
+        p.set_data(X, Y)
+        fits[restart] = (p, p.fit())
+    (warm, warm_fit), (fresh, fresh_fit) = fits[False], fits[True]
+    assert collapsed_outputs(warm.gp).tolist() == [True, True]  # the warm start stays in the collapsed optimum
+    # output 0 (a sine) takes the fresh fit; output 1 is linear: its collapse is the better optimum and stays
+    assert collapsed_outputs(fresh.gp).tolist() == [False, True]
+    assert "fresh fit kept for [0]" in fresh_fit.message
+    assert fresh_fit.loss < warm_fit.loss - 100
+    torch.testing.assert_close(fresh.outputscale[1], warm.outputscale[1])  # the output kept warm is the warm fit
+    x = X[:50]
+    assert (fresh.predict(x)[0][:, 0] - Y[:50, 0]).abs().mean() < 0.1 * (warm.predict(x)[0][:, 0] - Y[:50, 0]).abs().mean()
+    # where no output has collapsed, the option changes nothing
+    same = [GPPolicy(3, 1, mean="linear", restart_collapsed=r) for r in (False, True)]
+    for q in same:
+        q.set_data(X[:100], Y[:100, :1])
+        q.fit()
+        q.set_data(X, Y[:, :1])
+        q.fit()
+    assert not collapsed_outputs(same[1].gp).any()
+    for a, b in zip(same[0].gp.parameters(), same[1].gp.parameters()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="restart_collapsed"):
+        GPPolicy(3, restart_collapsed="sometimes")
+
+
+def test_restart_collapsed_keeps_the_warm_fit_when_the_restart_fails(monkeypatch):
+    X, Y = _collapsing_data()
+    p = GPPolicy(3, 2, mean="linear", restart_collapsed=True)
+    p.set_data(X[:3], Y[:3])
+    p.fit()
+    p.set_data(X, Y)
+    calls = []
+    real = gp_fitting_mod.optimize
+
+    def fail_second(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:  # the restart's optimizer
+            raise gp_fitting_mod.OptimizerFailed("no progress")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(gp_fitting_mod, "optimize", fail_second)
+    r = p.fit()
+    assert len(calls) == 2 and r.success and "restart of collapsed output(s) [0, 1] failed" in r.message
+    assert collapsed_outputs(p.gp).all()  # the warm fit, restored
 
 
 # --------------------------------------------------------------------------------------- errors

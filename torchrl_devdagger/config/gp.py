@@ -62,6 +62,10 @@ class GPConfig(ConfigBase):
         lengthscale_upper_bound: upper bound of the lengthscales, ``null`` for none.
         fit_iterations: L-BFGS iterations of the first fit.
         warm_fit_iterations: L-BFGS iterations of each later (warm-started) fit.
+        restart_collapsed: after a warm-started fit, re-fit each output that explains everything as noise
+            (outputscale below 1e-3 of its noise) or has a constant kernel from the initial hyperparameters
+            (``fit_iterations``), and keep, output by output, whichever fit has the higher marginal likelihood:
+            a warm start cannot leave that optimum once the data has outgrown it.
         fit_tolerance_grad: L-BFGS gradient tolerance.
         fit_tolerance_change: L-BFGS tolerance on loss and parameter changes.
         adam_iterations: steps of the Adam fallback.
@@ -101,6 +105,7 @@ class GPConfig(ConfigBase):
     lengthscale_upper_bound: Optional[float] = None
     fit_iterations: int = 100
     warm_fit_iterations: int = 5
+    restart_collapsed: bool = False
     fit_tolerance_grad: float = 1e-5
     fit_tolerance_change: float = 1e-7
     adam_iterations: int = 150
@@ -159,6 +164,7 @@ class GPConfig(ConfigBase):
                 )
         self.fit_iterations = check_int(name("fit_iterations"), self.fit_iterations, minimum=1)
         self.warm_fit_iterations = check_int(name("warm_fit_iterations"), self.warm_fit_iterations, minimum=1)
+        self.restart_collapsed = check_bool(name("restart_collapsed"), self.restart_collapsed)
         self.fit_tolerance_grad = check_positive(name("fit_tolerance_grad"), self.fit_tolerance_grad)
         self.fit_tolerance_change = check_positive(name("fit_tolerance_change"), self.fit_tolerance_change)
         self.adam_iterations = check_int(name("adam_iterations"), self.adam_iterations, minimum=1)

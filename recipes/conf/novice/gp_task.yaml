@@ -15,6 +15,7 @@ target_scale: null           # targets standardized at each fit
 initial_lengthscale: null
 fit_iterations: 50
 warm_fit_iterations: 20
+restart_collapsed: true      # an output stuck explaining everything as noise is re-fitted afresh (kept if its MLL is higher)
 fit_subset: 500              # hyperparameters on the exact MLL of 500 random points; predictions use all of them
 pixels:                      # a visual novice: the GP on the encoder's latents
   mean: constant

@@ -27,6 +27,7 @@ from torchrl_devdagger.modules.batchnorm import recompute_batchnorm_statistics
 from torchrl_devdagger.modules.gp.fitting import (
     FitResult,
     GPFitWarning,
+    collapsed_outputs,
     fit_hyperparameters,
     mll_loss,
     optimize,
@@ -112,17 +113,6 @@ def _load_state(module: nn.Module, state: dict[str, torch.Tensor]) -> None:
             current[k].copy_(v)
 
 
-def _collapsed(policy: GPPolicy) -> torch.Tensor:
-    """``[m]`` bool: outputs whose GP explains everything as noise or has a constant kernel."""
-    gp = policy.gp
-    m, d = policy.action_dim, policy.input_dim
-    with torch.no_grad():
-        s = gp.covar_module.outputscale.reshape(m)
-        noise = gp.likelihood.noise.reshape(m)
-        ls = gp.covar_module.base_kernel.lengthscale.reshape(m, d)
-        return (s < 1e-3 * noise) | (ls.min(-1).values > 100.0 * math.sqrt(d))
-
-
 def _revive_collapsed_gp(policy: GPPolicy) -> str | None:
     """Restarts GP hyperparameters stuck where the features get no gradient; returns what was done.
 
@@ -139,7 +129,7 @@ def _revive_collapsed_gp(policy: GPPolicy) -> str | None:
         s = gp.covar_module.outputscale.reshape(m)
         noise = gp.likelihood.noise.reshape(m)
         ls = gp.covar_module.base_kernel.lengthscale.reshape(m, d)
-        collapsed = _collapsed(policy)
+        collapsed = collapsed_outputs(policy.gp)
         if not bool(collapsed.any()):
             return None
         new_s = torch.where(collapsed, torch.full_like(s, cfg.initial_outputscale), s)
@@ -168,7 +158,7 @@ def _prefit_gp(policy: GPPolicy, params, Z, Yt, jitter: float, iterations: int) 
     except (NotPSDError, RuntimeError, ValueError, ArithmeticError) as err:
         restore_parameters(params, start)
         return f"GP pre-fit failed ({short_error(err)}), kept the previous hyperparameters"
-    if _collapsed(policy).any():
+    if collapsed_outputs(policy.gp).any():
         # uninformative latents (e.g. a random encoder): their GP optimum explains everything as
         # noise, where the encoder gets no gradient; start from the previous values instead
         restore_parameters(params, start)

@@ -18,7 +18,7 @@ from linear_operator.utils.errors import NotPSDError
 from torch import nn
 
 from torchrl_devdagger.modules.gp.inducing import choose_inducing_inputs
-from torchrl_devdagger.modules.gp.model import exact_marginal_log_likelihood, sgpr_collapsed_bound
+from torchrl_devdagger.modules.gp.model import build_gp, exact_marginal_log_likelihood, sgpr_collapsed_bound
 from torchrl_devdagger.modules.gp.sparse_predictor import INDUCING_JITTER
 from torchrl_devdagger.modules.gp.standardization import (
     STATISTICS,
@@ -31,6 +31,7 @@ from torchrl_devdagger.modules.gp.training_set import short_error, training_feat
 __all__ = [
     "FitResult",
     "GPFitWarning",
+    "collapsed_outputs",
     "OptimizerFailed",
     "fit_hyperparameters",
     "fit_subset_indices",
@@ -102,6 +103,62 @@ def fit_subset_indices(policy, n: int | None = None) -> torch.Tensor | None:
     seed = (_SUBSET_SEED + 1_000_003 * int(policy.num_fits) + n) % (2**63)
     gen = torch.Generator().manual_seed(seed)
     return torch.randperm(n, generator=gen)[:size].sort().values.to(policy.device)
+
+
+def collapsed_outputs(gp) -> torch.Tensor:
+    """``[m]`` bool: the outputs of ``gp`` that explain everything as noise or have a constant kernel.
+
+    An output has collapsed when its outputscale is below 1e-3 of its noise variance, or when its
+    shortest lengthscale exceeds ``100 * sqrt(d)`` standardized units (the kernel is then flat over
+    the data). Both are optima of the marginal likelihood with an almost zero gradient, which a
+    warm-started fit does not leave.
+    """
+    hp = gp.hyperparameters()
+    with torch.no_grad():
+        d = hp["lengthscale"].shape[-1]
+        return (hp["outputscale"] < 1e-3 * hp["noise"]) | (hp["lengthscale"].min(-1).values > 100.0 * math.sqrt(d))
+
+
+def _restart_collapsed(policy, params, Z, Yt, jitter: float, objective: str) -> tuple[float, str] | None:
+    """Re-fits the collapsed outputs of a warm-started fit from the initial hyperparameters (``restart_collapsed``).
+
+    Each collapsed output keeps the fresh fit if its marginal likelihood (on the same points) is
+    higher, else the warm one; the other outputs keep the warm fit. Returns ``(loss, message)`` of
+    the outcome, or None when no output had collapsed.
+    """
+    gp = policy.gp
+    which = collapsed_outputs(gp)
+    if not bool(which.any()) or any(p.dim() == 0 or p.shape[0] != which.numel() for p in params):
+        return None
+    warm = [p.detach().clone() for p in params]
+    with torch.no_grad():
+        warm_mll = exact_marginal_log_likelihood(gp, Z, Yt, jitter=jitter)
+        fresh = build_gp(policy.options, policy.input_dim, policy.action_dim).to(Z.device)
+        for p, q in zip(params, (q for q in fresh.parameters() if q.requires_grad)):
+            p.copy_(q)
+    outputs = which.nonzero().flatten().tolist()
+    try:
+        optimize(
+            lambda: mll_loss(gp, Z, Yt, jitter, objective), params, method="lbfgs",
+            iterations=policy.options.fit_iterations, tolerance_grad=policy.options.fit_tolerance_grad,
+            tolerance_change=policy.options.fit_tolerance_change,
+        )
+        with torch.no_grad():
+            fresh_mll = exact_marginal_log_likelihood(gp, Z, Yt, jitter=jitter)
+    except (NotPSDError, OptimizerFailed, RuntimeError, ValueError, ArithmeticError) as err:
+        restore_parameters(params, warm)
+        return -float(warm_mll.sum()), f"restart of collapsed output(s) {outputs} failed ({short_error(err)}), kept the warm fit"
+    keep = which & torch.isfinite(fresh_mll) & (fresh_mll > warm_mll)
+    with torch.no_grad():
+        for p, w in zip(params, warm):
+            p.copy_(torch.where(keep.view(-1, *([1] * (p.dim() - 1))), p, w))
+        final = torch.where(keep, fresh_mll, warm_mll)
+    kept = keep.nonzero().flatten().tolist()
+    return -float(final.sum()), (
+        f"collapsed output(s) {outputs} re-fitted from the initial hyperparameters: "
+        + (f"the fresh fit kept for {kept} (MLL per point {warm_mll[keep].tolist()} -> {fresh_mll[keep].tolist()})"
+           if kept else "the warm fit was better")
+    )
 
 
 def restore_parameters(params: list[torch.Tensor], values: list[torch.Tensor]) -> None:
@@ -309,6 +366,7 @@ def fit_hyperparameters(
     messages: list[str] = []
     evaluations = [0]
     accepted = None
+    restart_note = None
     optimizers = ["lbfgs", "adam"] if optimizer == "lbfgs" else ["adam"]
     gp.train()
     try:
@@ -332,6 +390,11 @@ def fit_hyperparameters(
                     break
             if accepted is not None:
                 break
+        if accepted is not None and options.restart_collapsed and int(policy.num_fits) > 0 and not sparse:
+            restart = _restart_collapsed(policy, params, Z, Yt, accepted[1], objective)
+            if restart is not None:
+                accepted = (accepted[0], accepted[1], restart[0], accepted[3])
+                restart_note = restart[1]
     finally:
         gp.eval()
 
@@ -365,6 +428,8 @@ def fit_hyperparameters(
         if messages:
             msg = "; ".join(messages) + f"; then {msg}"
             warnings.warn("GPPolicy.fit(): " + msg, GPFitWarning, stacklevel=3)
+        if restart_note is not None:
+            msg += f"; {restart_note}"
         result = FitResult(
             True, loss, iters, evaluations[0], seconds, msg, method, jitter, n, converged,
             None if subset is None else int(subset.numel()),

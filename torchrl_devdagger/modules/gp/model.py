@@ -23,6 +23,7 @@ from linear_operator.utils.cholesky import psd_safe_cholesky
 
 __all__ = [
     "BatchIndependentExactGP",
+    "build_gp",
     "make_likelihood",
     "default_lengthscale_prior",
     "exact_marginal_log_likelihood",
@@ -197,6 +198,31 @@ class BatchIndependentExactGP(gpytorch.models.ExactGP):
             out["weights"] = self.mean_module.weights.reshape(m, self.input_dim)
             out["bias"] = self.mean_module.bias.reshape(m)
         return out
+
+
+def build_gp(options, input_dim: int, action_dim: int) -> BatchIndependentExactGP:
+    """The float64 model of a :class:`~torchrl_devdagger.modules.GPPolicy` with ``options`` (a ``GPConfig``), before any fit.
+
+    Its likelihood, mean, kernel, constraints and initial hyperparameters (``initial_noise``,
+    ``initial_outputscale``, ``initial_lengthscale``: one value or one per input) are the options';
+    a linear mean through the origin (``mean_bias=false``) has its offset frozen. A fit that starts
+    afresh (``restart_collapsed``) copies its initial values from such a model.
+    """
+    likelihood = make_likelihood(action_dim, noise_lower_bound=options.noise_lower_bound, initial_noise=options.initial_noise)
+    gp = BatchIndependentExactGP(
+        input_dim, action_dim, likelihood, mean=options.mean, lengthscale_prior=options.lengthscale_prior,
+        lengthscale_lower_bound=options.lengthscale_lower_bound, lengthscale_upper_bound=options.lengthscale_upper_bound,
+        initial_outputscale=options.initial_outputscale, outputscale_lower_bound=options.outputscale_lower_bound,
+    ).to(torch.float64)
+    if options.initial_lengthscale is not None:
+        kernel = gp.covar_module.base_kernel
+        values = torch.as_tensor(options.initial_lengthscale, dtype=torch.float64).reshape(-1)
+        kernel.lengthscale = values.expand(input_dim).expand_as(kernel.lengthscale).clone()
+    if options.mean == "linear" and not options.mean_bias:
+        # a frozen offset: fits optimize only parameters that require grad, and the rescaling for
+        # new statistics keeps its output-unit value (0)
+        gp.mean_module.bias.requires_grad_(False)
+    return gp.eval()
 
 
 # ---------------------------------------------------------------------------------------- objective

@@ -18,7 +18,7 @@ from torchrl_devdagger.config.gp import GPConfig, check_action_mapping
 from torchrl_devdagger.modules.features import FeatureScaling
 from torchrl_devdagger.modules.gp.cache import PredictionCache
 from torchrl_devdagger.modules.gp.fitting import FitResult, fit_hyperparameters, fit_subset_indices
-from torchrl_devdagger.modules.gp.model import BatchIndependentExactGP, make_likelihood
+from torchrl_devdagger.modules.gp.model import build_gp
 from torchrl_devdagger.modules.gp.prediction import predict_stacked
 from torchrl_devdagger.modules.gp.serialization import (
     dtype_to_str,
@@ -163,21 +163,7 @@ class GPPolicy(TensorDictModuleBase):
         self._trainable_feature = feature is not None and any(p.requires_grad for p in feature.parameters())
         self._discrete = opts.action_mapping == "discrete"
         self._argmax = opts.action_mapping == "argmax"
-        likelihood = make_likelihood(action_dim, noise_lower_bound=opts.noise_lower_bound, initial_noise=opts.initial_noise)
-        self.gp = BatchIndependentExactGP(
-            input_dim, action_dim, likelihood, mean=opts.mean, lengthscale_prior=opts.lengthscale_prior,
-            lengthscale_lower_bound=opts.lengthscale_lower_bound, lengthscale_upper_bound=opts.lengthscale_upper_bound,
-            initial_outputscale=opts.initial_outputscale, outputscale_lower_bound=opts.outputscale_lower_bound,
-        ).to(torch.float64)
-        if initial_ls is not None:
-            kernel = self.gp.covar_module.base_kernel
-            values = torch.as_tensor(initial_ls, dtype=torch.float64).reshape(-1)
-            kernel.lengthscale = values.expand(input_dim).expand_as(kernel.lengthscale).clone()
-        self.gp.eval()
-        if opts.mean == "linear" and not opts.mean_bias:
-            # a frozen offset: fits optimize only parameters that require grad, and the rescaling for
-            # new statistics keeps its output-unit value (0)
-            self.gp.mean_module.bias.requires_grad_(False)
+        self.gp = build_gp(opts, input_dim, action_dim)
 
         register_buffers(self, obs_shape, str_to_dtype(obs_dtype) if isinstance(obs_dtype, str) else obs_dtype)
         self._data_version = 0
