@@ -8,7 +8,7 @@ arms: [uncertainty, decision, uncertainty_paced, decision_paced, random, quantil
 budgets:                   # expert labels per run, per task: from far below the expert to at it
   cartpole: [2, 4, 8, 16]
   pendulum_swingup: [25, 50, 100, 200]
-  mountain_car: [25, 50, 100, 200]
+  mountain_car: [6, 12, 25, 50, 100, 200]   # 6 and 12 since restart_collapsed: random is at 0.8-0.9 from 25 on
   lunar_lander: [50, 100, 200, 400]
   cartpole_pixels: [2, 4, 8, 16]   # the state-estimate novice (the default visual novice); 2, 4, 8 are measured (docs/label_efficiency)
 warmup_fraction: 0.25      # the gated arms' warm-up: this share of the budget (rounded down), the same for each

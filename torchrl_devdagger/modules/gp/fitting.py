@@ -296,7 +296,10 @@ def fit_hyperparameters(
     re-expressed in the new units). L-BFGS runs from the current hyperparameters; a Cholesky failure
     is retried with the next jitter level, any other failure falls back to Adam. With ``fit_subset``
     and more points, the objective is the exact MLL of :func:`fit_subset_indices`; above
-    ``max_exact_points``, the SGPR bound over all points, jointly with the inducing inputs.
+    ``max_exact_points``, the SGPR bound over all points, jointly with the inducing inputs. With
+    ``restart_collapsed``, a warm fit's collapsed outputs (:func:`collapsed_outputs`) are fitted again
+    from the initial hyperparameters and each keeps the fit with the higher marginal likelihood
+    (exact GPs only; the message says which).
 
     Args:
         policy (GPPolicy): the novice.
