@@ -31,8 +31,8 @@ from torchrl_devdagger.modules.gp.training_set import short_error, training_feat
 __all__ = [
     "FitResult",
     "GPFitWarning",
-    "collapsed_outputs",
     "OptimizerFailed",
+    "collapsed_outputs",
     "fit_hyperparameters",
     "fit_subset_indices",
     "mll_loss",
@@ -119,25 +119,25 @@ def collapsed_outputs(gp) -> torch.Tensor:
         return (hp["outputscale"] < 1e-3 * hp["noise"]) | (hp["lengthscale"].min(-1).values > 100.0 * math.sqrt(d))
 
 
-def _restart_collapsed(policy, params, Z, Yt, jitter: float, objective: str) -> tuple[float, str] | None:
+def _restart_collapsed(policy, params, Z, Yt, jitter: float, objective: str, warm_loss: float) -> tuple[float, str] | None:
     """Re-fits the collapsed outputs of a warm-started fit from the initial hyperparameters (``restart_collapsed``).
 
     Each collapsed output keeps the fresh fit if its marginal likelihood (on the same points) is
     higher, else the warm one; the other outputs keep the warm fit. Returns ``(loss, message)`` of
-    the outcome, or None when no output had collapsed.
+    the outcome (``warm_loss`` if the restart failed), or None when no output had collapsed.
     """
     gp = policy.gp
     which = collapsed_outputs(gp)
     if not bool(which.any()) or any(p.dim() == 0 or p.shape[0] != which.numel() for p in params):
         return None
     warm = [p.detach().clone() for p in params]
-    with torch.no_grad():
-        warm_mll = exact_marginal_log_likelihood(gp, Z, Yt, jitter=jitter)
-        fresh = build_gp(policy.options, policy.input_dim, policy.action_dim).to(Z.device)
-        for p, q in zip(params, (q for q in fresh.parameters() if q.requires_grad)):
-            p.copy_(q)
     outputs = which.nonzero().flatten().tolist()
-    try:
+    try:  # a numerical failure keeps the warm fit: fit() never raises for one
+        with torch.no_grad():
+            warm_mll = exact_marginal_log_likelihood(gp, Z, Yt, jitter=jitter)
+            fresh = build_gp(policy.options, policy.input_dim, policy.action_dim).to(Z.device)
+            for p, q in zip(params, (q for q in fresh.parameters() if q.requires_grad)):
+                p.copy_(q)
         optimize(
             lambda: mll_loss(gp, Z, Yt, jitter, objective), params, method="lbfgs",
             iterations=policy.options.fit_iterations, tolerance_grad=policy.options.fit_tolerance_grad,
@@ -147,7 +147,7 @@ def _restart_collapsed(policy, params, Z, Yt, jitter: float, objective: str) -> 
             fresh_mll = exact_marginal_log_likelihood(gp, Z, Yt, jitter=jitter)
     except (NotPSDError, OptimizerFailed, RuntimeError, ValueError, ArithmeticError) as err:
         restore_parameters(params, warm)
-        return -float(warm_mll.sum()), f"restart of collapsed output(s) {outputs} failed ({short_error(err)}), kept the warm fit"
+        return warm_loss, f"restart of collapsed output(s) {outputs} failed ({short_error(err)}), kept the warm fit"
     keep = which & torch.isfinite(fresh_mll) & (fresh_mll > warm_mll)
     with torch.no_grad():
         for p, w in zip(params, warm):
@@ -394,7 +394,7 @@ def fit_hyperparameters(
             if accepted is not None:
                 break
         if accepted is not None and options.restart_collapsed and int(policy.num_fits) > 0 and not sparse:
-            restart = _restart_collapsed(policy, params, Z, Yt, accepted[1], objective)
+            restart = _restart_collapsed(policy, params, Z, Yt, accepted[1], objective, accepted[2])
             if restart is not None:
                 accepted = (accepted[0], accepted[1], restart[0], accepted[3])
                 restart_note = restart[1]
