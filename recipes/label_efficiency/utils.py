@@ -26,6 +26,8 @@ ARMS = {
     "decision": ("devdagger", ("gate=decision",)),
     "uncertainty_paced": ("devdagger", ("gate=uncertainty", "gate.pace=true")),  # the threshold keeps to the budget
     "decision_paced": ("devdagger", ("gate=decision", "gate.pace=true")),
+    # the same, paced on log(sigma / margin): within the pacing's reach where log P(wrong) is far below it
+    "decision_paced_margin": ("devdagger", ("gate=decision", "gate.pace=true", "gate.units=margin")),
     "random": ("devdagger", ("gate=random",)),
     "quantile": ("devdagger", ("gate=quantile",)),
     # the GP's std over its running quantile, paced: a score without the scale that a collapsed outputscale takes away
@@ -37,7 +39,7 @@ ARMS = {
     "bc": ("bc", ()),
     "dagger": ("dagger", ()),
 }
-GATED = ("uncertainty", "decision", "uncertainty_paced", "decision_paced", "random", "quantile", "quantile_paced",
+GATED = ("uncertainty", "decision", "uncertainty_paced", "decision_paced", "decision_paced_margin", "random", "quantile", "quantile_paced",
          "ensemble", "ensemble_random", "ensemble_paced")
 RATED = ("random", "quantile", "quantile_paced", "ensemble", "ensemble_random", "ensemble_paced")
 #: arm -> the random gate with the same novice, its paired control beside ``random`` (the GP novice's)

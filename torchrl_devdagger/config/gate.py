@@ -207,6 +207,9 @@ class DecisionGateConfig(GateConfig):
         mapping: how the outputs become the action (``discrete``, ``argmax``, ``identity``); ``null``: the task's.
         std: ``latent`` (f's std, default) or ``predictive``.
         tolerance: continuous actions: the action error that counts as wrong, in the label's units, > 0.
+        units: the score the pacing (``pace=true``) moves its threshold on: ``probability`` (``log P(wrong)``,
+            default) or ``margin`` (``log(sigma / margin)``: the same ranking and plain rule, but within the
+            pacing's reach where the action is far from flipping; needs ``p < 0.5``).
     """
 
     name: str = "decision"
@@ -214,6 +217,7 @@ class DecisionGateConfig(GateConfig):
     mapping: Optional[str] = None
     std: str = "latent"
     tolerance: float = 0.1
+    units: str = "probability"
 
     def validate(self) -> None:
         super().validate()
@@ -223,6 +227,11 @@ class DecisionGateConfig(GateConfig):
         self.mapping = check_choice(self.label("mapping"), self.mapping, ("discrete", "argmax", "identity", None))
         self.std = check_choice(self.label("std"), self.std, GATE_STDS)
         self.tolerance = check_positive(self.label("tolerance"), self.tolerance)
+        self.units = check_choice(self.label("units"), self.units, ("probability", "margin"))
+        if self.units == "margin" and self.p >= 0.5:
+            raise ValueError(f"gate.units=margin with gate.p={self.p} is not allowed: a wrong-action probability "
+                             "over 0.5 needs a negative margin, so nothing would rank above the threshold. Use "
+                             "gate.p < 0.5, or gate.units=probability.")
 
 
 _GATES: dict[str, type[GateConfig]] = {

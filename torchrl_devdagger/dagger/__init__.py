@@ -3,7 +3,7 @@ from torchrl_devdagger.dagger.checkpoint import CheckpointError, can_snapshot, l
 from torchrl_devdagger.dagger.budget import LabelBudgetGate, split_budget
 from torchrl_devdagger.dagger.paced import PacedGate
 from torchrl_devdagger.dagger.fleet import FleetGate
-from torchrl_devdagger.dagger.decision_gate import DecisionGate, wrong_action_probability
+from torchrl_devdagger.dagger.decision_gate import DecisionGate, log_std_over_margin, wrong_action_probability
 from torchrl_devdagger.dagger.collectors import (
     BACKENDS,
     load_worker_query_states,
@@ -66,6 +66,7 @@ __all__ = [
     "LabelBudgetGate",
     "DecisionGate",
     "wrong_action_probability",
+    "log_std_over_margin",
     "split_budget",
     "load_worker_query_states",
     "worker_query_states",

@@ -10,10 +10,16 @@ from tensordict.utils import NestedKey
 from torchrl_devdagger._validation import check_choice, check_positive, check_probability
 from torchrl_devdagger.dagger.gates import Gate, GateDecision
 
-__all__ = ["DECISION_MAPPINGS", "DecisionGate", "log_wrong_action_probability", "wrong_action_probability"]
+__all__ = [
+    "DECISION_MAPPINGS", "DECISION_UNITS", "DecisionGate", "log_std_over_margin", "log_wrong_action_probability",
+    "wrong_action_probability",
+]
 
 #: How the novice's outputs become its action (a task's ``action_mapping``).
 DECISION_MAPPINGS = ("discrete", "argmax", "identity")
+#: The units of :meth:`DecisionGate.log_ratio`, the score a :class:`~torchrl_devdagger.dagger.PacedGate` moves its
+#: threshold on: ``probability`` (``log P(wrong)``) or ``margin`` (``log(sigma / margin)``).
+DECISION_UNITS = ("probability", "margin")
 
 _SQRT2 = math.sqrt(2.0)
 
@@ -74,6 +80,32 @@ def log_wrong_action_probability(loc: torch.Tensor, std: torch.Tensor, mapping: 
     return torch.where(bad, 0.0, log_probability)
 
 
+def log_std_over_margin(loc: torch.Tensor, std: torch.Tensor, mapping: str, tolerance: float = 0.1) -> torch.Tensor:
+    """``log(sigma / margin)`` per env (float64 ``[*batch]``): the std of f over its distance from changing the
+    action (the margins of :func:`wrong_action_probability`; the largest over dims for ``identity``), a monotone
+    function of the wrong-action probability that stays in a small range however far the action is from flipping
+    (``log P`` goes as ``-margin^2 / (2 sigma^2)``). ``+inf`` on the boundary (a zero margin) and for a non-finite
+    mean or std, ``-inf`` for a zero std or where the action cannot change.
+    """
+    margin, spread, bad = _margin_and_spread(loc, std, mapping, tolerance)
+    if margin is None:
+        return torch.where(bad, math.inf, torch.full(bad.shape, -math.inf, dtype=torch.float64, device=bad.device))
+    value = torch.where(margin > 0, spread.log() - margin.log(), torch.where(spread > 0, math.inf, -math.inf))
+    if mapping == "identity":
+        value = value.amax(-1)
+    return torch.where(bad, math.inf, value)
+
+
+def _margin_threshold(p: float, mapping: str) -> float:
+    """``log`` of the margin-to-std ratio ``z_p`` below which the wrong-action probability exceeds ``p``:
+    ``Phi(-z) > p`` (``2 Phi(-z) > p`` for ``identity``); ``inf`` for ``p = 0``."""
+    if p == 0:
+        return math.inf
+    q = p / 2 if mapping == "identity" else p
+    z = -float(torch.special.ndtri(torch.tensor(q, dtype=torch.float64)))
+    return math.log(z) if z > 0 else -math.inf
+
+
 class DecisionGate(Gate):
     """Query iff the posterior probability that the novice's action is wrong exceeds ``p``.
 
@@ -89,6 +121,11 @@ class DecisionGate(Gate):
         mapping (str): the task's action mapping (``discrete``, ``argmax``, ``identity``; the recipes take the task's).
         std (str): ``latent`` (the noise-free std of f, default: the action is f's) or ``predictive``.
         tolerance (float): ``identity`` only: the action error that counts as wrong, in the label's units.
+        units (str): what :meth:`log_ratio` measures, for ``gate.pace=true``: ``probability`` (default:
+            ``log(P(wrong) / p)``) or ``margin`` (``log(sigma / margin) + log z_p``, with ``Phi(-z_p) = p``). Both
+            rank states alike and are > 0 exactly where the plain rule asks; they differ in how far a pacing
+            multiplier moves the rule. Far from the boundary ``log P`` falls as ``-(margin / sigma)^2 / 2`` (about
+            -5e9 at a margin of 1 and a std of 1e-5, beyond the pacing's e^-50), where ``margin`` is -11.5.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -99,13 +136,22 @@ class DecisionGate(Gate):
         tensor([False,  True, False])
     """
 
-    def __init__(self, p: float = 0.1, mapping: str = "discrete", std: str = "latent", tolerance: float = 0.1):
+    def __init__(self, p: float = 0.1, mapping: str = "discrete", std: str = "latent", tolerance: float = 0.1,
+                 units: str = "probability"):
         self.p = check_probability("gate.p", p)
         if self.p >= 1:
             raise ValueError("gate.p=1 is not allowed: it must be in [0, 1) (gate=never never asks).")
         self.mapping = check_choice("gate.mapping", mapping, DECISION_MAPPINGS)
         self.std = check_choice("gate.std", std, ("predictive", "latent"))
         self.tolerance = check_positive("gate.tolerance", tolerance)
+        self.units = check_choice("gate.units", units, DECISION_UNITS)
+        self._log_z = _margin_threshold(self.p, self.mapping)
+        if self.units == "margin" and self._log_z == -math.inf:
+            raise ValueError(
+                f"gate.units=margin with gate.p={self.p} is not allowed for the {self.mapping!r} mapping: a "
+                f"wrong-action probability over {self.p} needs a negative margin, so no state would ever rank above "
+                "the threshold. Use gate.p < 0.5, or gate.units=probability."
+            )
         self.std_key: NestedKey = "latent_scale" if self.std == "latent" else "scale"
         self.loc_key: NestedKey = "loc"
 
@@ -124,11 +170,16 @@ class DecisionGate(Gate):
 
     def log_ratio(self, tensordict: TensorDictBase) -> torch.Tensor | None:
         """``log(P(wrong action) / p)`` per env (float64), computed in log space, so that probabilities far below
-        float64's range still rank (a :class:`PacedGate` lowers its threshold to them); ``None`` when the novice's
-        mean or std is missing."""
+        float64's range still rank (a :class:`PacedGate` lowers its threshold to them); with ``units="margin"``,
+        ``log(sigma / margin) + log z_p``; ``None`` when the novice's mean or std is missing."""
         loc, std = tensordict.get(self.loc_key, None), tensordict.get(self.std_key, None)
         if loc is None or std is None:
             return None
+        if self.units == "margin":
+            value = log_std_over_margin(loc, std, self.mapping, self.tolerance)
+            if self.p == 0:  # the plain rule asks wherever the action can change at all
+                return torch.where(value > -math.inf, math.inf, -math.inf).to(torch.float64)
+            return value + self._log_z
         log_p = -math.inf if self.p == 0 else math.log(self.p)
         return log_wrong_action_probability(loc, std, self.mapping, self.tolerance) - log_p
 

@@ -11,3 +11,4 @@ p: 0.1
 mapping: null
 std: latent
 tolerance: 0.1
+units: probability          # the score gate.pace=true moves its threshold on: probability (log P(wrong)) or margin (log(sigma / margin))
