@@ -923,6 +923,9 @@ def test_linear_mean_without_bias_passes_through_the_origin():
     ({"target_scale": float("nan")}, "target_scale"),
     ({"initial_lengthscale": [1.0, 2.0, 3.0]}, "initial_lengthscale"),
     ({"initial_lengthscale": -1.0}, "initial_lengthscale"),
+    # on a bound the constraint's raw parameter is infinite: every fit would fail (found on the visual IL novice)
+    ({"initial_lengthscale": [20.0, 30.0], "lengthscale_lower_bound": 20.0}, "strictly between"),
+    ({"initial_lengthscale": [2.0, 5.0], "lengthscale_upper_bound": 5.0}, "strictly between"),
 ])
 def test_normalization_options_are_checked(kwargs, match):
     with pytest.raises(ValueError, match=match):

@@ -156,11 +156,13 @@ class GPConfig(ConfigBase):
                 )
         if self.initial_lengthscale is not None:
             upper = math.inf if self.lengthscale_upper_bound is None else self.lengthscale_upper_bound
-            if not all(self.lengthscale_lower_bound <= v <= upper for v in self.initial_lengthscale):
+            if not all(self.lengthscale_lower_bound < v < upper for v in self.initial_lengthscale):
+                # on a bound the constraint's raw parameter is infinite and every fit fails
                 raise ValueError(
                     f"{name('initial_lengthscale')}={self.initial_lengthscale!r}: the initial lengthscales must lie "
-                    f"between lengthscale_lower_bound={self.lengthscale_lower_bound!r} and lengthscale_upper_bound="
-                    f"{self.lengthscale_upper_bound!r}: move them inside, or widen the bounds."
+                    f"strictly between lengthscale_lower_bound={self.lengthscale_lower_bound!r} and "
+                    f"lengthscale_upper_bound={self.lengthscale_upper_bound!r} (on a bound no fit can move them): move "
+                    "them inside, or widen the bounds."
                 )
         self.fit_iterations = check_int(name("fit_iterations"), self.fit_iterations, minimum=1)
         self.warm_fit_iterations = check_int(name("warm_fit_iterations"), self.warm_fit_iterations, minimum=1)
