@@ -359,10 +359,15 @@ def make_figures(summary: Mapping[str, Any], cfg: Mapping[str, Any], folder: Pat
     """One figure per task: normalized score against expert labels (log scale), a line and a 95% band per arm."""
     from torchrl_devdagger.evaluation.plots import _figure, _save
 
+    import matplotlib
+
     folder.mkdir(parents=True, exist_ok=True)
+    palette = matplotlib.colormaps["tab20"]  # one colour per arm, the same in every figure (the default cycle has 10)
+    colours = {arm: palette(i % palette.N) for i, arm in enumerate(ARMS)}
+    colours["random"] = "black"  # the reference every arm is compared with
     paths = []
     for task, per in summary.items():
-        fig, axes = _figure(1, 1, (6.0, 4.0))
+        fig, axes = _figure(1, 1, (7.5, 4.0))
         ax = axes[0][0]
         for arm, s in per.items():
             cells = [s["budgets"][b] for b in cfg["budgets"][task] if b in s["budgets"]]
@@ -371,14 +376,15 @@ def make_figures(summary: Mapping[str, Any], cfg: Mapping[str, Any], folder: Pat
             x = [c["labels"] for c in cells]
             y = [c["score"] for c in cells]
             half = [0.0 if math.isnan(c["ci95"]) else c["ci95"] for c in cells]
-            line, = ax.plot(x, y, marker="o", label=arm, linestyle="--" if arm == "random" else "-")
-            ax.fill_between(x, [a - h for a, h in zip(y, half)], [a + h for a, h in zip(y, half)], color=line.get_color(), alpha=0.15)
+            line, = ax.plot(x, y, marker="o", label=arm, linestyle="--" if arm == "random" else "-",
+                            color=colours.get(arm), linewidth=2.5 if arm == "random" else 1.5)
+            ax.fill_between(x, [a - h for a, h in zip(y, half)], [a + h for a, h in zip(y, half)], color=line.get_color(), alpha=0.12)
         ax.set_xscale("log", base=2)
         ax.axhline(cfg["target"], color="grey", linewidth=0.8, linestyle=":")
         ax.set_xlabel("expert labels (log scale)")
         ax.set_ylabel("normalized score")
         ax.set_title(f"{task}: score against labels at equal budgets")
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # outside: the bands stay visible
         path = folder / f"{task}.png"
         _save(fig, path)
         paths.append(path)
