@@ -47,6 +47,8 @@ def test_every_arm_runs_under_the_budget_with_the_same_warmup_and_the_rate_that_
         task, arm, budget, seed = job.key.split("/")
         k = int(budget[1:])
         assert f"collector.label_budget={k}" in job.overrides and "protocol=paper" in job.overrides
+        # no cell reads a learning curve, and it does not change the run (test_table1): none is evaluated
+        assert "evaluation.curve_points=[]" in job.overrides
         if arm in le.GATED:
             assert f"gate.warmup_steps={k // 4}" in job.overrides
         if arm in le.RATED:
