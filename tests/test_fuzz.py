@@ -261,7 +261,7 @@ def test_gp_policy_refusals_name_the_problem():
     assert torch.isfinite(policy.predict(torch.zeros(1, 2))[0]).all()
     with pytest.raises(ValueError, match=r"GPPolicy\(capacity=1000000000000\): cannot allocate"):
         GPPolicy(2, 1, capacity=10**12)
-    with pytest.raises(ValueError, match="initial lengthscales must lie between"):
+    with pytest.raises(ValueError, match="initial lengthscales must lie strictly between"):
         GPPolicy(2, 1, initial_lengthscale=500.0, lengthscale_lower_bound=1.0, lengthscale_upper_bound=100.0)
 
 
