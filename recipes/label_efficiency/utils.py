@@ -39,8 +39,8 @@ ARMS = {
     "bc": ("bc", ()),
     "dagger": ("dagger", ()),
 }
-GATED = ("uncertainty", "decision", "uncertainty_paced", "decision_paced", "decision_paced_margin", "random", "quantile", "quantile_paced",
-         "ensemble", "ensemble_random", "ensemble_paced")
+GATED = ("uncertainty", "decision", "uncertainty_paced", "decision_paced", "decision_paced_margin", "random", "quantile",
+         "quantile_paced", "ensemble", "ensemble_random", "ensemble_paced")
 RATED = ("random", "quantile", "quantile_paced", "ensemble", "ensemble_random", "ensemble_paced")
 #: arm -> the random gate with the same novice, its paired control beside ``random`` (the GP novice's)
 SAME_NOVICE_RANDOM = {"ensemble": "ensemble_random", "ensemble_paced": "ensemble_random"}
@@ -360,9 +360,9 @@ def write_json(summary: Mapping[str, Any], cfg: Mapping[str, Any], path: Path, e
 
 def make_figures(summary: Mapping[str, Any], cfg: Mapping[str, Any], folder: Path) -> list[Path]:
     """One figure per task: normalized score against expert labels (log scale), a line and a 95% band per arm."""
-    from torchrl_devdagger.evaluation.plots import _figure, _save
-
     import matplotlib
+
+    from torchrl_devdagger.evaluation.plots import _figure, _save
 
     folder.mkdir(parents=True, exist_ok=True)
     palette = matplotlib.colormaps["tab20"]  # one colour per arm, the same in every figure (the default cycle has 10)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from statistics import NormalDist
 
 import torch
 from tensordict import TensorDictBase
@@ -101,8 +102,7 @@ def _margin_threshold(p: float, mapping: str) -> float:
     ``Phi(-z) > p`` (``2 Phi(-z) > p`` for ``identity``); ``inf`` for ``p = 0``."""
     if p == 0:
         return math.inf
-    q = p / 2 if mapping == "identity" else p
-    z = -float(torch.special.ndtri(torch.tensor(q, dtype=torch.float64)))
+    z = -NormalDist().inv_cdf(p / 2 if mapping == "identity" else p)
     return math.log(z) if z > 0 else -math.inf
 
 
