@@ -16,6 +16,8 @@ import time
 import warnings
 from pathlib import Path
 
+from omegaconf import OmegaConf
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT / "recipes"), str(ROOT / "recipes" / "label_efficiency")]
 import utils as le  # noqa: E402
@@ -33,9 +35,11 @@ parser.add_argument("--out", default="outputs/bench_le_cell")
 def main() -> None:
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
-    cfg = le.check_config({"tasks": [args.task], "arms": sorted({args.arm, "random"}), "budgets": {args.task: [args.budget]},
-                           "seeds": 1, "first_seed": args.seed, "workers": 1, "threads": 1, "quick": False,
-                           "out": args.out, "target": 0.9, "warmup_fraction": 0.25})
+    defaults = OmegaConf.to_container(OmegaConf.load(ROOT / "recipes" / "label_efficiency" / "config.yaml"))
+    defaults.pop("hydra", None)  # the benchmark's own defaults (warm-up share, target, ...), this one cell
+    cfg = le.check_config({**defaults, "tasks": [args.task], "arms": sorted({args.arm, "random"}),
+                           "budgets": {args.task: [args.budget]}, "seeds": 1, "first_seed": args.seed, "workers": 1,
+                           "threads": 1, "quick": False, "out": args.out})
     job = next(j for j in le.make_jobs(cfg) if j.key.split("/")[1] == args.arm)
     with_curve = tuple(o for o in job.overrides if o not in le.UNREAD)
     variants = {"cell (no curve)": job.overrides, "with the curve": with_curve}
