@@ -412,6 +412,35 @@ def test_restart_collapsed_keeps_the_warm_fit_when_the_restart_fails(monkeypatch
     assert collapsed_outputs(p.gp).all()  # the warm fit, restored
 
 
+def test_restart_collapsed_leaves_an_output_with_constant_targets_alone(monkeypatch):
+    # mountain car's idle action: every label 0; a fresh fit of it collapses again, so none is tried
+    X, Y = _collapsing_data()
+    Y = torch.stack([Y[:, 0], torch.zeros_like(Y[:, 0])], -1)
+    p = GPPolicy(3, 2, mean="linear", restart_collapsed=True)
+    p.set_data(X[:3], Y[:3])
+    p.fit()
+    p.set_data(X, Y)
+    calls = []
+    real = gp_fitting_mod.optimize
+
+    def count(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(gp_fitting_mod, "optimize", count)
+    r = p.fit()
+    assert len(calls) == 2 and "re-fitted" in r.message and "[0]" in r.message and "[0, 1]" not in r.message
+    assert collapsed_outputs(p.gp).tolist() == [False, True]
+    # with only the constant output collapsed, no restart is run at all
+    q = GPPolicy(3, 1, mean="linear", restart_collapsed=True)
+    q.set_data(X[:3], Y[:3, 1:])
+    q.fit()
+    q.set_data(X, Y[:, 1:])
+    calls.clear()
+    r = q.fit()
+    assert len(calls) == 1 and "re-fitted" not in r.message
+
+
 # --------------------------------------------------------------------------------------- errors
 def test_non_finite_input_raises_naming_the_key():
     policy, _, _ = _fitted(n=10)

@@ -65,7 +65,8 @@ class GPConfig(ConfigBase):
         restart_collapsed: after a warm-started fit, re-fit each output that explains everything as noise
             (outputscale below 1e-3 of its noise) or has a constant kernel from the initial hyperparameters
             (``fit_iterations``), and keep, output by output, whichever fit has the higher marginal likelihood:
-            a warm start cannot leave that optimum once the data has outgrown it.
+            a warm start cannot leave that optimum once the data has outgrown it. An output whose targets are
+            all equal (an action the expert never uses) is left as it is: it has nothing but noise to fit.
         fit_tolerance_grad: L-BFGS gradient tolerance.
         fit_tolerance_change: L-BFGS tolerance on loss and parameter changes.
         adam_iterations: steps of the Adam fallback.

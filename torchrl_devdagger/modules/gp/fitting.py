@@ -127,7 +127,9 @@ def _restart_collapsed(policy, params, Z, Yt, jitter: float, objective: str, war
     the outcome (``warm_loss`` if the restart failed), or None when no output had collapsed.
     """
     gp = policy.gp
-    which = collapsed_outputs(gp)
+    # an output whose targets are all equal has nothing but noise to explain (mountain car's idle action): a fresh
+    # fit would collapse again, so it is left as it is
+    which = collapsed_outputs(gp) & (Yt.amax(-1) > Yt.amin(-1)).to(Yt.device)
     if not bool(which.any()) or any(p.dim() == 0 or p.shape[0] != which.numel() for p in params):
         return None
     warm = [p.detach().clone() for p in params]
@@ -299,7 +301,7 @@ def fit_hyperparameters(
     ``max_exact_points``, the SGPR bound over all points, jointly with the inducing inputs. With
     ``restart_collapsed``, a warm fit's collapsed outputs (:func:`collapsed_outputs`) are fitted again
     from the initial hyperparameters and each keeps the fit with the higher marginal likelihood
-    (exact GPs only; the message says which).
+    (exact GPs only; the message says which); outputs whose targets are all equal are not.
 
     Args:
         policy (GPPolicy): the novice.
