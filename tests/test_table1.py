@@ -42,7 +42,7 @@ def test_curve_frames_round_up_to_batch_ends_and_drop_the_final_point():
 
 def test_evaluation_options_are_checked():
     assert EvaluationConfig.from_dict(None).to_dict() == {"baselines": True, "curve_points": [0.25, 0.5], "curve_episodes": 5,
-                                                          "figures": True}
+                                                          "figures": True, "baseline_cache": None}
     with pytest.raises(ValueError, match="evaluation.curve_points"):
         EvaluationConfig.from_dict({"curve_points": [1.5]})
     with pytest.raises(ValueError, match="evaluation.baselines"):

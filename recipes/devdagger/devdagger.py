@@ -27,7 +27,7 @@ import torch
 
 from torchrl_devdagger.config import RecipeConfig
 from torchrl_devdagger.dagger import DAggerTrainer, EnvSnapshot, GPLearner, RunCheckpoint, check_gate_inputs, make_collector
-from torchrl_devdagger.evaluation import evaluate_policy, normalized_score, plot_learning_curve, plot_query_timeline
+from torchrl_devdagger.evaluation import BaselineCache, evaluate_policy, normalized_score, plot_learning_curve, plot_query_timeline
 from torchrl_devdagger.evaluation.curve import LearningCurve, curve_frames
 from torchrl_devdagger.evaluation.diagnostics import run_diagnostics
 from torchrl_devdagger.factories import (
@@ -131,11 +131,15 @@ def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     # ---- evaluate the novice, the expert and a random policy on the same seeds, disjoint from training
     max_steps = cfg.protocol.max_steps
     stats = {"novice": evaluate_policy(learner.policy, make_eval_env, seeds, max_steps, success=success)}
+    baselines = _baseline_cache(cfg, seeds)  # the same in every run of this task, env, protocol, seed and commit
     if cfg.evaluation.baselines:
-        expert = make_expert(cfg.expert, cfg.task)
-        stats["expert"] = evaluate_policy(expert, make_eval_env, seeds, max_steps, reset_policy=getattr(expert, "reset", None),
-                                          success=success)
-        stats["random"] = evaluate_policy(None, make_eval_env, seeds, max_steps, success=success)
+        def evaluate_expert():
+            expert = make_expert(cfg.expert, cfg.task)
+            return evaluate_policy(expert, make_eval_env, seeds, max_steps, reset_policy=getattr(expert, "reset", None),
+                                   success=success)
+
+        stats["expert"] = baselines.get("expert", evaluate_expert)
+        stats["random"] = baselines.get("random", lambda: evaluate_policy(None, make_eval_env, seeds, max_steps, success=success))
     if logger is not None:
         for name, s in stats.items():
             logger.log_scalar(f"eval/{name}_balanced_duration", s.mean_balanced_duration, step=train.frames)
@@ -145,11 +149,12 @@ def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     results = _results(cfg, train, stats, seeds)
     results["resume_exact"] = trainer.resume_exact  # False after a resume from an episode start (not a snapshot)
     if isinstance(learner, GPLearner):
-        results["calibration"] = run_diagnostics(cfg, learner, dataset, run_dir, interface)
+        results["calibration"] = run_diagnostics(cfg, learner, dataset, run_dir, interface, cache=baselines)
         results["novice_hyperparameters"] = learner.hyperparameters()
         learner.module.save(run_dir / "novice.pt")  # atomic: a temporary file, then a rename
     else:
         _write_atomically(run_dir / "novice.pt", lambda path: torch.save(learner.module.state_dict(), path))
+    results["baselines_cached"] = list(baselines.hits)  # what was read from evaluation.baseline_cache
     _write_atomically(run_dir / "results.json", lambda path: path.write_text(json.dumps(results, indent=2)))
     if cfg.evaluation.figures:  # the task metric against labels, and the labels and gate score against steps
         plot_learning_curve(results, run_dir / "curves.png", metric=_metric_key(cfg))
@@ -200,6 +205,13 @@ def _results(cfg: RecipeConfig, train, stats, seeds) -> dict[str, Any]:
         "eval_seeds": seeds,
         "config": cfg.to_dict(),
     }
+
+
+def _baseline_cache(cfg: RecipeConfig, seeds) -> BaselineCache:
+    """``evaluation.baseline_cache``, keyed by everything the baselines' evaluations depend on (the commit for the code)."""
+    fields = {"task": cfg.task.to_dict(), "expert": cfg.expert.to_dict(), "env": cfg.env.to_dict(),
+              "protocol": cfg.protocol.to_dict(), "device": cfg.device, "seeds": list(seeds), "commit": _git_commit()}
+    return BaselineCache(cfg.evaluation.baseline_cache, fields)
 
 
 def _metric_key(cfg: RecipeConfig) -> str:

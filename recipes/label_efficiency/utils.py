@@ -48,11 +48,18 @@ SAME_NOVICE_RANDOM = {"ensemble": "ensemble_random", "ensemble_paced": "ensemble
 CAPTURES = ("capture_at_10", "capture_at_20", "capture_unweighted_at_20", "capture_decision_at_20")
 #: the recipe fields each cell sets: `overrides` may not set them
 CONTROLLED = ("task", "protocol", "seed", "gate", "novice", "env.from_pixels", "collector.label_budget",
-              "gate.warmup_steps", "gate.rate", "gate.pace", "protocol.bc_demo_steps", "protocol.visual_bc_demo_steps")
+              "evaluation.baseline_cache", "gate.warmup_steps", "gate.rate", "gate.pace", "protocol.bc_demo_steps", "protocol.visual_bc_demo_steps")
 #: every cell: no learning curve (no cell reads it; it evaluates the novice during training, about a sixth of a
 #: lunar-lander run's time, and draws from no RNG the run uses, so the cells' results are the same without it)
 UNREAD = ("evaluation.curve_points=[]",)
 QUICK = ("protocol.eval_episodes=2", "diagnostics.episodes=0", "evaluation.figures=false")
+
+
+def baseline_cache(out: Path) -> str:
+    """Every cell's ``evaluation.baseline_cache``: ``out/baselines``. The expert's and the random policy's
+    evaluations depend on the task and seed only, so the first cell of each (task, seed) evaluates them and the
+    other cells read them (the same numbers as evaluating them again)."""
+    return f"evaluation.baseline_cache={Path(out) / 'baselines'}"
 
 
 def _int(cfg: Mapping[str, Any], field: str, minimum: int) -> int:
@@ -156,7 +163,8 @@ def make_jobs(cfg: Mapping[str, Any]) -> list[Job]:
     jobs = []
     for task in cfg["tasks"]:
         frames = total_frames(task, cfg["quick"])
-        base = (*task_overrides(task), *UNREAD, *(QUICK + (f"collector.total_frames={frames}",) if cfg["quick"] else ()))
+        base = (*task_overrides(task), *UNREAD, baseline_cache(cfg["out"]),
+                *(QUICK + (f"collector.total_frames={frames}",) if cfg["quick"] else ()))
         for arm in cfg["arms"]:
             if arm.startswith("ensemble") and task in PIXEL_TASKS:
                 continue  # the MLP ensemble learns from states only: no cells (its row reads "-")

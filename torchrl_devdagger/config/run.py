@@ -159,6 +159,10 @@ class EvaluationConfig(ConfigBase):
         figures: write ``curves.png`` (the task metric against expert labels: the curve points, the final
             evaluation, the expert's and random policy's levels) and ``queries.png`` (labels and the gate's
             score against collection steps).
+        baseline_cache: a folder where the baselines' evaluations are kept
+            (:class:`~torchrl_devdagger.evaluation.BaselineCache`, keyed by the task, expert, env, protocol,
+            evaluation seeds and git commit), so runs that share them evaluate the expert and the random
+            policy once; ``None``: every run evaluates them. Clear it after changing the code outside git.
     """
 
     _group: ClassVar[str] = "evaluation"
@@ -167,8 +171,11 @@ class EvaluationConfig(ConfigBase):
     curve_points: List[float] = dataclasses.field(default_factory=lambda: [0.25, 0.5])
     curve_episodes: int = 5
     figures: bool = True
+    baseline_cache: Optional[str] = None
 
     def validate(self) -> None:
+        if self.baseline_cache is not None and (not isinstance(self.baseline_cache, str) or not self.baseline_cache):
+            raise ValueError(f"evaluation.baseline_cache={self.baseline_cache!r}: expected a folder path, or null for no cache.")
         if not isinstance(self.baselines, bool):
             raise ValueError(f"evaluation.baselines={self.baselines!r}: expected true or false.")
         points = [] if self.curve_points is None else self.curve_points

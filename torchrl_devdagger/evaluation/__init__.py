@@ -1,4 +1,5 @@
 """Evaluation: balanced duration, return and success under a protocol, and how informative a novice's uncertainty is."""
+from torchrl_devdagger.evaluation.baseline_cache import BaselineCache
 from torchrl_devdagger.evaluation.calibration import (
     auroc,
     calibration_report,
@@ -34,6 +35,7 @@ from torchrl_devdagger.evaluation.rollouts import EvalStats, evaluate_policy, me
 from torchrl_devdagger.evaluation.run_figures import plot_learning_curve, plot_query_timeline
 
 __all__ = [
+    "BaselineCache",
     "EvalStats",
     "PROTOCOLS",
     "Protocol",

@@ -8,6 +8,7 @@ import torch
 
 from torchrl_devdagger.config import RecipeConfig
 from torchrl_devdagger.config.novice import FEATURES
+from torchrl_devdagger.evaluation.baseline_cache import BaselineCache
 from torchrl_devdagger.evaluation.calibration import calibration_report, format_calibration
 from torchrl_devdagger.evaluation.heldout import collect_heldout_states
 from torchrl_devdagger.evaluation.plots import plot_calibration, plot_latent_space, plot_uncertainty_map
@@ -16,7 +17,8 @@ from torchrl_devdagger.factories import CALIBRATION_SEED_OFFSET, eval_seeds, mak
 __all__ = ["run_diagnostics"]
 
 
-def run_diagnostics(cfg: RecipeConfig, learner, dataset, run_dir: str | Path, interface=None) -> dict[str, Any]:
+def run_diagnostics(cfg: RecipeConfig, learner, dataset, run_dir: str | Path, interface=None,
+                    cache: BaselineCache | None = None) -> dict[str, Any]:
     """Calibration of the novice's std on held-out states (printed, and returned for ``results.json``).
 
     The held-out states are ``diagnostics.episodes`` expert episodes in which a uniformly random action
@@ -27,6 +29,8 @@ def run_diagnostics(cfg: RecipeConfig, learner, dataset, run_dir: str | Path, in
     ``latent_space.png`` (visual) or ``uncertainty_map.png`` (state: theta against theta_dot).
     ``interface`` (default :func:`~torchrl_devdagger.factories.probe`) says where the expert writes its label;
     an expert that writes only a discrete ``"action"`` has no label to compare with, and is skipped.
+    ``cache`` (a :class:`~torchrl_devdagger.evaluation.BaselineCache`) keeps the held-out states, which do not
+    depend on the novice, for the next run of the same task, env, protocol and seed.
     """
     diag = cfg.diagnostics
     if diag.episodes <= 0:
@@ -38,14 +42,18 @@ def run_diagnostics(cfg: RecipeConfig, learner, dataset, run_dir: str | Path, in
     run_dir = Path(run_dir)
     input_key = cfg.input_key
     state_key = "observation" if input_key == "pixels" else input_key
-    heldout = collect_heldout_states(
-        lambda s: make_task_env(cfg.task, cfg.env, max_steps=cfg.protocol.max_steps, seed=s),
-        eval_seeds(cfg.seed, diag.episodes, offset=CALIBRATION_SEED_OFFSET),
-        cfg.protocol.max_steps,
-        expert=_labelling(make_expert(cfg.expert, cfg.task), interface.expert_key),
-        behaviour_random_prob=diag.random_action_prob,
-        observation_key=state_key,
-    )
+    seeds = eval_seeds(cfg.seed, diag.episodes, offset=CALIBRATION_SEED_OFFSET)
+
+    def collect():
+        return collect_heldout_states(
+            lambda s: make_task_env(cfg.task, cfg.env, max_steps=cfg.protocol.max_steps, seed=s), seeds,
+            cfg.protocol.max_steps, expert=_labelling(make_expert(cfg.expert, cfg.task), interface.expert_key),
+            behaviour_random_prob=diag.random_action_prob, observation_key=state_key,
+        )
+
+    cache = BaselineCache(None, {}) if cache is None else cache
+    heldout = cache.get_states("heldout", collect, extra={"seeds": seeds, "random_action_prob": diag.random_action_prob,
+                                                          "state_key": state_key, "expert_key": interface.expert_key})
     gp = learner.module
     # a run that took no label: no training states (not the policy's inputs, which are frames from pixels)
     train_states = dataset[:].get(state_key) if len(dataset) else heldout.get(state_key)[:0]
