@@ -68,6 +68,22 @@ def test_the_pixel_task_runs_the_visual_novice_and_leaves_out_the_state_only_ens
     assert "protocol.visual_bc_demo_steps=50" in bc.overrides
 
 
+def test_a_task_can_run_its_own_arms(tmp_path):
+    cfg = le.check_config({**BASE, "tasks": ["cartpole", "cartpole_pixels"], "budgets": {"cartpole": [2], "cartpole_pixels": [4]},
+                           "arms_by_task": {"cartpole_pixels": ["uncertainty", "random"]}, "out": str(tmp_path)})
+    arms = {}
+    for job in le.make_jobs(cfg):
+        arms.setdefault(job.key.split("/")[0], set()).add(job.key.split("/")[1])
+    assert arms == {"cartpole": set(le.ARMS), "cartpole_pixels": {"uncertainty", "random"}}
+    rows = [{"task": "cartpole_pixels", "arm": a, "budget": 4, "seed": 0, "expert_labels": 3, "normalized_score": 0.5}
+            for a in ("uncertainty", "random")]
+    summary = le.summarize(rows, {**cfg, "tasks": ["cartpole_pixels"]})
+    assert set(summary["cartpole_pixels"]) == {"uncertainty", "random"}
+    for bad in ({"cartpole_pixels": ["uncertainty"]}, {"cartpole_pixels": ["oracle", "random"]}, {"atari": ["random"]}):
+        with pytest.raises(ValueError, match="arms_by_task"):
+            le.check_config({**BASE, "arms_by_task": bad, "out": str(tmp_path)})
+
+
 def test_extra_overrides_reach_every_run_after_the_arms_own(tmp_path):
     extra = ["novice.outputscale_lower_bound=0.5", "+env.fast_render=true"]
     jobs = le.make_jobs(le.check_config({**BASE, "overrides": extra, "out": str(tmp_path)}))
@@ -105,6 +121,14 @@ def test_the_paired_difference_against_random_is_signed_and_has_an_interval():
     assert "| random |" in text and "(reference)" in text and "K=8" in text
 
 
+def test_the_run_time_of_each_task_is_summed_from_its_runs():
+    rows = [{"task": "cartpole", "run_seconds": 30.0}, {"task": "cartpole", "run_seconds": 90.0},
+            {"task": "mountain_car", "run_seconds": None}, {"task": "mountain_car", "run_seconds": 60.0}]
+    parts = le.run_minutes(rows)
+    assert parts == {"cartpole": {"minutes": 2.0, "runs": 2, "untimed": 0}, "mountain_car": {"minutes": 1.0, "runs": 2, "untimed": 1}}
+    assert le.format_run_minutes(parts).endswith("cartpole 2.0 min (2 runs), mountain_car 1.0 min (2 runs, 1 untimed).")
+
+
 @pytest.mark.slow
 def test_the_quick_benchmark_runs_every_arm_from_the_command_line(tmp_path):
     out = tmp_path / "le"
@@ -117,8 +141,12 @@ def test_the_quick_benchmark_runs_every_arm_from_the_command_line(tmp_path):
     assert {r["arm"] for r in rows} == set(le.ARMS) and len(rows) == len(le.ARMS) * 2
     for r in rows:
         assert int(r["expert_labels"]) <= int(r["budget"]) and r["task"] == "cartpole" and r["metric"] == "balanced_duration"
-        assert math.isfinite(float(r["normalized_score"]))
+        assert math.isfinite(float(r["normalized_score"])) and float(r["run_seconds"]) > 0
     summary = json.loads((out / "label_efficiency.json").read_text())
+    assert summary["run_minutes"]["cartpole"]["runs"] == len(rows) and summary["run_minutes"]["cartpole"]["untimed"] == 0
+    # the baselines are evaluated once per (task, seed): every other cell read them from out/baselines
+    cached = [json.loads(p.read_text())["baselines_cached"] for p in (out / "runs").rglob("results.json")]
+    assert sum("expert" in c for c in cached) >= len(rows) - 2 and list((out / "baselines").glob("expert-*.json"))
     assert summary["runs"] == len(rows) and "area_vs_random" in summary["summary"]["cartpole"]["uncertainty"]
     assert (out / "figures" / "cartpole.png").stat().st_size > 1000
     assert "# Label efficiency" in (out / "label_efficiency.md").read_text()

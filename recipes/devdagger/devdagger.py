@@ -49,6 +49,7 @@ from torchrl_devdagger.factories import (
 def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     """Trains a novice as ``cfg`` says (a :class:`RecipeConfig` or a mapping of its groups), evaluates it
     beside the expert and a random policy, and writes the results to ``run_dir``."""
+    started = time.perf_counter()
     cfg = cfg if isinstance(cfg, RecipeConfig) else RecipeConfig.from_dict(cfg)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -155,6 +156,7 @@ def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     else:
         _write_atomically(run_dir / "novice.pt", lambda path: torch.save(learner.module.state_dict(), path))
     results["baselines_cached"] = list(baselines.hits)  # what was read from evaluation.baseline_cache
+    results["run_seconds"] = time.perf_counter() - started  # this call's wall time, evaluations included (not a resume's earlier part)
     _write_atomically(run_dir / "results.json", lambda path: path.write_text(json.dumps(results, indent=2)))
     if cfg.evaluation.figures:  # the task metric against labels, and the labels and gate score against steps
         plot_learning_curve(results, run_dir / "curves.png", metric=_metric_key(cfg))

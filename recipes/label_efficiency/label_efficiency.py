@@ -33,9 +33,11 @@ from utils import (  # noqa: E402
     check_config,
     compare,
     format_markdown,
+    format_run_minutes,
     make_figures,
     make_jobs,
     reused_rows,
+    run_minutes,
     run_row,
     summarize,
     verify_jobs,
@@ -66,6 +68,9 @@ def main(cfg: DictConfig) -> None:
     jobs = make_jobs(bench)
     taken = reused_rows(bench["reuse"], jobs)  # cells of earlier benchmarks' csv files, not run again
     jobs = [j for j in jobs if j.key not in taken]
+    for task, own in bench["arms_by_task"].items():
+        if task in bench["tasks"]:
+            print(f"{task}: its own arms (arms_by_task.{task}) {own}, not `arms`", flush=True)
     print(f"{len(jobs)} runs on {bench['workers']} worker(s), {len(taken)} rows taken from {bench['reuse']}; "
           f"finished runs under {out / 'runs'} are reused.", flush=True)
 
@@ -84,10 +89,11 @@ def main(cfg: DictConfig) -> None:
     header = (f"# Label efficiency at equal budgets\n\n{date.today().isoformat()}, commit {_commit()}, "
               f"{len(rows)} runs ({sum(o.reused for o in outcomes.values()) + len(taken)} reused) in {minutes:.1f} min on "
               f"{bench['workers']} worker(s): `python recipes/label_efficiency/label_efficiency.py "
-              + " ".join(sys.argv[1:]) + "`")
+              + " ".join(sys.argv[1:]) + "`\n\n" + format_run_minutes(run_minutes(rows)))
     (out / "label_efficiency.md").write_text(format_markdown(summary, bench, header))
     write_json(summary, bench, out / "label_efficiency.json", {"date": date.today().isoformat(), "commit": _commit(),
-                                                                  "minutes": minutes, "runs": len(rows), "failed": len(failed)})
+                                                                  "minutes": minutes, "runs": len(rows), "failed": len(failed),
+                                                                  "run_minutes": run_minutes(rows)})
     if bench["figures"]:
         make_figures(summary, bench, out / "figures")
     print((out / "label_efficiency.md").read_text())

@@ -91,6 +91,16 @@ def check_config(cfg: Mapping[str, Any]) -> dict[str, Any]:
             raise ValueError(f"arms: {arm!r} is not an arm; choose from {list(ARMS)}.")
     if "random" not in arms:
         raise ValueError("arms: the random arm is the benchmark's reference; keep it in `arms`.")
+    arms_by_task = {}
+    for task, own in dict(cfg.get("arms_by_task") or {}).items():
+        if task not in known:
+            raise ValueError(f"arms_by_task: {task!r} is not a shipped task; choose from {known}.")
+        own = list(own or [])
+        unknown = [a for a in own if a not in ARMS]
+        if unknown or "random" not in own:
+            raise ValueError(f"arms_by_task.{task}={own!r} is not allowed: a list of arms from {list(ARMS)} that "
+                             "holds random, the reference.")
+        arms_by_task[task] = own
     budgets = dict(cfg.get("budgets") or {})
     for task in tasks:
         values = budgets.get(task)
@@ -110,7 +120,7 @@ def check_config(cfg: Mapping[str, Any]) -> dict[str, Any]:
             raise ValueError(f"overrides: {o!r} sets {key}, which the benchmark sets per cell; the fields it "
                              f"controls are {sorted(CONTROLLED)}.")
     out = {
-        "tasks": tasks, "arms": arms, "budgets": budgets, "warmup_fraction": fraction, "overrides": list(extra),
+        "tasks": tasks, "arms": arms, "arms_by_task": arms_by_task, "budgets": budgets, "warmup_fraction": fraction, "overrides": list(extra),
         "seeds": _int(cfg, "seeds", 1), "first_seed": _int(cfg, "first_seed", 0),
         "workers": _int(cfg, "workers", 1), "threads": _int(cfg, "threads", 1),
         "target": float(cfg.get("target", 0.9)), "quick": bool(cfg.get("quick", False)),
@@ -121,6 +131,11 @@ def check_config(cfg: Mapping[str, Any]) -> dict[str, Any]:
         out["seeds"] = 1
         out["budgets"] = {t: b[:2] for t, b in budgets.items() if t in tasks}
     return out
+
+
+def task_arms(cfg: Mapping[str, Any], task: str) -> list[str]:
+    """The arms run on ``task``: its ``arms_by_task`` entry, else ``arms``."""
+    return list((cfg.get("arms_by_task") or {}).get(task, cfg["arms"]))
 
 
 def total_frames(task: str, quick: bool) -> int:
@@ -165,7 +180,7 @@ def make_jobs(cfg: Mapping[str, Any]) -> list[Job]:
         frames = total_frames(task, cfg["quick"])
         base = (*task_overrides(task), *UNREAD, baseline_cache(cfg["out"]),
                 *(QUICK + (f"collector.total_frames={frames}",) if cfg["quick"] else ()))
-        for arm in cfg["arms"]:
+        for arm in task_arms(cfg, task):
             if arm.startswith("ensemble") and task in PIXEL_TASKS:
                 continue  # the MLP ensemble learns from states only: no cells (its row reads "-")
             recipe = ARMS[arm][0]
@@ -192,14 +207,14 @@ def run_row(job: Job, results: Mapping[str, Any]) -> dict[str, Any]:
         "value": novice.get("mean_return", novice.get("mean_balanced_duration")),
         "normalized_score": results.get("normalized_score"),
         "success_rate": novice.get("success_rate"), "commit": results.get("commit"),
-        "wall_seconds": results.get("train", {}).get("wall_seconds"),
+        "wall_seconds": results.get("train", {}).get("wall_seconds"), "run_seconds": results.get("run_seconds"),
         **{key: (results.get("calibration") or {}).get(key) for key in CAPTURES},
     }
 
 
 def write_csv(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
     columns = ["task", "arm", "budget", "seed", "expert_labels", "metric", "value", "normalized_score", "success_rate",
-               *CAPTURES, "commit", "wall_seconds"]
+               *CAPTURES, "commit", "wall_seconds", "run_seconds"]
     with open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=columns)
         writer.writeheader()
@@ -215,7 +230,7 @@ def read_rows(path: Path) -> list[dict[str, Any]]:
         for line, raw in enumerate(csv.DictReader(f), start=2):
             try:
                 row = {**raw, "budget": int(raw["budget"]), "seed": int(raw["seed"]), "expert_labels": int(raw["expert_labels"])}
-                for key in ("value", "normalized_score", "success_rate", "wall_seconds", *CAPTURES):
+                for key in ("value", "normalized_score", "success_rate", "wall_seconds", "run_seconds", *CAPTURES):
                     row[key] = None if raw.get(key) in (None, "") else float(raw[key])
             except (KeyError, TypeError, ValueError) as err:
                 raise ValueError(f"reuse: {path} line {line} is not a label_efficiency.csv row ({err!r}).") from None
@@ -290,7 +305,7 @@ def summarize(rows: Sequence[Mapping[str, Any]], cfg: Mapping[str, Any]) -> dict
         budgets = cfg["budgets"][task]
         per: dict[str, Any] = {}
         seed_areas: dict[str, dict[int, float]] = {}
-        for arm in cfg["arms"]:
+        for arm in task_arms(cfg, task):
             cells = {}
             by_seed: dict[int, list[float]] = {}
             for budget in budgets:
@@ -314,7 +329,7 @@ def summarize(rows: Sequence[Mapping[str, Any]], cfg: Mapping[str, Any]) -> dict
                 "area": area([b for b in budgets if b in cells], means) if means else None,
                 "labels_to_target": labels_to_reach([b for b in budgets if b in cells], means, cfg["target"]) if means else None,
             }
-        for arm in cfg["arms"]:
+        for arm in task_arms(cfg, task):
             for field, control in (("area_vs_random", "random"), ("area_vs_same_novice", SAME_NOVICE_RANDOM.get(arm))):
                 if arm == control or control is None:
                     continue
@@ -323,6 +338,28 @@ def summarize(rows: Sequence[Mapping[str, Any]], cfg: Mapping[str, Any]) -> dict
                     per[arm][field] = versus
         summary[task] = per
     return summary
+
+
+def run_minutes(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per task: the summed ``run_seconds`` of its rows in minutes (on W workers a part's wall time is about this / W)
+    and how many rows had none (reused from a run before the field, or from another csv)."""
+    out: dict[str, dict[str, Any]] = {}
+    for r in rows:
+        part = out.setdefault(r["task"], {"minutes": 0.0, "runs": 0, "untimed": 0})
+        part["runs"] += 1
+        seconds = r.get("run_seconds")
+        if seconds is None or seconds == "":
+            part["untimed"] += 1
+        else:
+            part["minutes"] += float(seconds) / 60
+    return out
+
+
+def format_run_minutes(parts: Mapping[str, Mapping[str, Any]]) -> str:
+    """One line: each task's summed run time, e.g. ``cartpole 5.1 min (220 runs)``."""
+    return "Summed run time per task (the wall time on W workers is about this / W): " + ", ".join(
+        f"{task} {p['minutes']:.1f} min ({p['runs']} runs" + (f", {p['untimed']} untimed)" if p["untimed"] else ")")
+        for task, p in parts.items()) + "."
 
 
 def _f(value: float | None, digits: int = 2) -> str:
