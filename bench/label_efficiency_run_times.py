@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
+import subprocess
 from pathlib import Path
 
 
@@ -21,9 +21,7 @@ def run_times(out: Path) -> dict[str, dict[str, float]]:
         task = results.relative_to(out / "runs").parts[0]
         end = results.stat().st_mtime
         seconds = json.loads(results.read_text()).get("run_seconds")
-        birth = getattr(os.stat(results.parent / "run.log"), "st_birthtime", None) if (results.parent / "run.log").exists() else None
-        if birth is None and (results.parent / "run.log").exists():
-            birth = _statx_birth(results.parent / "run.log")
+        birth = _birth(results.parent / "run.log")
         if seconds is None and birth is not None:
             seconds = end - birth
         start = birth if birth is not None else end - (seconds or 0.0)
@@ -37,10 +35,10 @@ def run_times(out: Path) -> dict[str, dict[str, float]]:
     return parts
 
 
-def _statx_birth(path: Path) -> float | None:
-    """The birth time of ``path`` from ``stat -c %W`` (Linux), or None where it is not recorded."""
-    import subprocess
-
+def _birth(path: Path) -> float | None:
+    """The birth time of ``path`` from ``stat -c %W`` (GNU stat), or None where it is not recorded or missing."""
+    if not path.exists():
+        return None
     try:
         value = int(subprocess.run(["stat", "-c", "%W", str(path)], capture_output=True, text=True, check=True).stdout)
     except (OSError, ValueError, subprocess.SubprocessError):

@@ -127,6 +127,8 @@ def test_the_run_time_of_each_task_is_summed_from_its_runs():
     parts = le.run_minutes(rows)
     assert parts == {"cartpole": {"minutes": 2.0, "runs": 2, "untimed": 0}, "mountain_car": {"minutes": 1.0, "runs": 2, "untimed": 1}}
     assert le.format_run_minutes(parts).endswith("cartpole 2.0 min (2 runs), mountain_car 1.0 min (2 runs, 1 untimed).")
+    old = le.run_minutes([{"task": "cartpole", "run_seconds": None}])
+    assert "cartpole not timed (1 runs" in le.format_run_minutes(old)
 
 
 @pytest.mark.slow

@@ -132,7 +132,8 @@ def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     # ---- evaluate the novice, the expert and a random policy on the same seeds, disjoint from training
     max_steps = cfg.protocol.max_steps
     stats = {"novice": evaluate_policy(learner.policy, make_eval_env, seeds, max_steps, success=success)}
-    baselines = _baseline_cache(cfg, seeds)  # the same in every run of this task, env, protocol, seed and commit
+    commit = _git_commit()
+    baselines = _baseline_cache(cfg, seeds, commit)  # the same in every run of this task, env, protocol, seed and commit
     if cfg.evaluation.baselines:
         def evaluate_expert():
             expert = make_expert(cfg.expert, cfg.task)
@@ -147,7 +148,7 @@ def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
             logger.log_scalar(f"eval/{name}_return", s.mean_return, step=train.frames)
 
     # ---- results: results.json (last, and whole: it marks a finished run) and novice.pt
-    results = _results(cfg, train, stats, seeds)
+    results = _results(cfg, train, stats, seeds, commit)
     results["resume_exact"] = trainer.resume_exact  # False after a resume from an episode start (not a snapshot)
     if isinstance(learner, GPLearner):
         results["calibration"] = run_diagnostics(cfg, learner, dataset, run_dir, interface, cache=baselines)
@@ -166,7 +167,7 @@ def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     return results
 
 
-def _results(cfg: RecipeConfig, train, stats, seeds) -> dict[str, Any]:
+def _results(cfg: RecipeConfig, train, stats, seeds, commit: str) -> dict[str, Any]:
     """The run's ``results.json``: labels, the evaluations, the collection's figures and the config."""
     novice = stats["novice"]
     final = {"frames": train.frames, "expert_labels": train.expert_labels, "mean_balanced_duration": novice.mean_balanced_duration,
@@ -178,7 +179,7 @@ def _results(cfg: RecipeConfig, train, stats, seeds) -> dict[str, Any]:
     if "expert" in stats:  # paired: the three policies on the same evaluation seeds
         extra["normalized_score"] = normalized_score(novice, stats["expert"], stats["random"])
     return {
-        "commit": _git_commit(),
+        "commit": commit,
         "task": cfg.task.name,
         "metric": cfg.task.metric,
         "protocol": cfg.protocol.name,
@@ -209,10 +210,10 @@ def _results(cfg: RecipeConfig, train, stats, seeds) -> dict[str, Any]:
     }
 
 
-def _baseline_cache(cfg: RecipeConfig, seeds) -> BaselineCache:
+def _baseline_cache(cfg: RecipeConfig, seeds, commit: str) -> BaselineCache:
     """``evaluation.baseline_cache``, keyed by everything the baselines' evaluations depend on (the commit for the code)."""
     fields = {"task": cfg.task.to_dict(), "expert": cfg.expert.to_dict(), "env": cfg.env.to_dict(),
-              "protocol": cfg.protocol.to_dict(), "device": cfg.device, "seeds": list(seeds), "commit": _git_commit()}
+              "protocol": cfg.protocol.to_dict(), "device": cfg.device, "seeds": list(seeds), "commit": commit}
     return BaselineCache(cfg.evaluation.baseline_cache, fields)
 
 

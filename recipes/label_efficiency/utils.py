@@ -357,9 +357,13 @@ def run_minutes(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
 
 def format_run_minutes(parts: Mapping[str, Mapping[str, Any]]) -> str:
     """One line: each task's summed run time, e.g. ``cartpole 5.1 min (220 runs)``."""
-    return "Summed run time per task (the wall time on W workers is about this / W): " + ", ".join(
-        f"{task} {p['minutes']:.1f} min ({p['runs']} runs" + (f", {p['untimed']} untimed)" if p["untimed"] else ")")
-        for task, p in parts.items()) + "."
+    def part(task: str, p: Mapping[str, Any]) -> str:
+        if p["untimed"] == p["runs"]:
+            return f"{task} not timed ({p['runs']} runs from before run_seconds)"
+        return f"{task} {p['minutes']:.1f} min ({p['runs']} runs" + (f", {p['untimed']} untimed)" if p["untimed"] else ")")
+
+    return ("Summed run time per task (the wall time on W workers is about this / W): "
+            + ", ".join(part(task, p) for task, p in parts.items()) + ".")
 
 
 def _f(value: float | None, digits: int = 2) -> str:
