@@ -391,22 +391,28 @@ def test_restart_collapsed_re_fits_an_output_a_warm_start_left_explaining_everyt
         GPPolicy(3, restart_collapsed="sometimes")
 
 
+def _count_optimize(monkeypatch, fail_at: int | None = None) -> list:
+    """Counts the fit's optimizer calls (raising OptimizerFailed at call ``fail_at``); returns the list of calls."""
+    calls = []
+    real = gp_fitting_mod.optimize
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == fail_at:
+            raise gp_fitting_mod.OptimizerFailed("no progress")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(gp_fitting_mod, "optimize", counting)
+    return calls
+
+
 def test_restart_collapsed_keeps_the_warm_fit_when_the_restart_fails(monkeypatch):
     X, Y = _collapsing_data()
     p = GPPolicy(3, 2, mean="linear", restart_collapsed=True)
     p.set_data(X[:3], Y[:3])
     p.fit()
     p.set_data(X, Y)
-    calls = []
-    real = gp_fitting_mod.optimize
-
-    def fail_second(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 2:  # the restart's optimizer
-            raise gp_fitting_mod.OptimizerFailed("no progress")
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(gp_fitting_mod, "optimize", fail_second)
+    calls = _count_optimize(monkeypatch, fail_at=2)  # the restart's optimizer fails
     r = p.fit()
     assert len(calls) == 2 and r.success and "restart of collapsed output(s) [0, 1] failed" in r.message
     assert collapsed_outputs(p.gp).all()  # the warm fit, restored
@@ -420,14 +426,7 @@ def test_restart_collapsed_leaves_an_output_with_constant_targets_alone(monkeypa
     p.set_data(X[:3], Y[:3])
     p.fit()
     p.set_data(X, Y)
-    calls = []
-    real = gp_fitting_mod.optimize
-
-    def count(*args, **kwargs):
-        calls.append(1)
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(gp_fitting_mod, "optimize", count)
+    calls = _count_optimize(monkeypatch)
     r = p.fit()
     assert len(calls) == 2 and "re-fitted" in r.message and "[0]" in r.message and "[0, 1]" not in r.message
     assert collapsed_outputs(p.gp).tolist() == [False, True]

@@ -76,32 +76,36 @@ class BaselineCache:
 
     def get(self, name: str, evaluate: Callable[[], EvalStats], extra: Mapping[str, Any] | None = None) -> EvalStats:
         """The stored evaluation ``name``, or ``evaluate()`` (stored for the next run); ``extra``: more key fields."""
-        path = self.path(name, extra)
-        if path is None:
-            return evaluate()
-        if path.is_file():
-            stats = self._read(path, name, extra, self._load_stats)
-            if stats is not None:
-                return stats
-        stats = evaluate()
-        self._write(path, lambda tmp: tmp.write_text(json.dumps({**self._key(name, extra), "stats": stats.to_dict()}, indent=1)))
-        return stats
+        def store(stats: EvalStats, tmp: Path) -> None:
+            tmp.write_text(json.dumps({**self._key(name, extra), "stats": stats.to_dict()}, indent=1))
+
+        return self._cached(name, extra, ".json", self._load_stats, evaluate, store)
 
     def get_states(self, name: str, collect: Callable[[], TensorDictBase], extra: Mapping[str, Any] | None = None) -> TensorDictBase:
         """The stored TensorDict ``name`` (e.g. held-out states), or ``collect()`` (stored for the next run)."""
-        path = self.path(name, extra, suffix=".pt")
+        def store(states: TensorDictBase, tmp: Path) -> None:
+            leaves = list(states.items(include_nested=True, leaves_only=True))
+            torch.save({"key": json.dumps(self._key(name, extra), sort_keys=True), "batch_size": list(states.batch_size),
+                        "keys": [list(k) if isinstance(k, tuple) else [k] for k, _ in leaves],
+                        "values": [v for _, v in leaves]}, tmp)
+
+        return self._cached(name, extra, ".pt", self._load_states, collect, store)
+
+    def _cached(self, name: str, extra, suffix: str, load, compute: Callable[[], Any], store: Callable[[Any, Path], None]):
+        """The entry's stored value (``load``), or ``compute()`` written by ``store`` (atomically)."""
+        path = self.path(name, extra, suffix=suffix)
         if path is None:
-            return collect()
+            return compute()
         if path.is_file():
-            states = self._read(path, name, extra, self._load_states)
-            if states is not None:
-                return states
-        states = collect()
-        leaves = list(states.items(include_nested=True, leaves_only=True))
-        entry = {"key": json.dumps(self._key(name, extra), sort_keys=True), "batch_size": list(states.batch_size),
-                 "keys": [list(k) if isinstance(k, tuple) else [k] for k, _ in leaves], "values": [v for _, v in leaves]}
-        self._write(path, lambda tmp: torch.save(entry, tmp))
-        return states
+            value = self._read(path, name, extra, load)
+            if value is not None:
+                return value
+        value = compute()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        store(value, tmp)
+        os.replace(tmp, path)
+        return value
 
     def _read(self, path: Path, name: str, extra, load):
         try:
@@ -136,10 +140,3 @@ class BaselineCache:
                 raise ValueError(f"entry {k} is not a finite tensor")
             states.set(tuple(k), v)
         return states
-
-    @staticmethod
-    def _write(path: Path, write: Callable[[Path], Any]) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-        write(tmp)
-        os.replace(tmp, path)
