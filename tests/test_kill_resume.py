@@ -115,7 +115,7 @@ def _dataset_rows(run_dir: Path) -> TensorDict:
 
 def _comparable(results: dict) -> dict:
     """results.json without what may differ between two runs of the same seed: timings, the config."""
-    results = {k: v for k, v in results.items() if k != "config"}
+    results = {k: v for k, v in results.items() if k not in ("config", "run_seconds")}
     results["train"] = {k: v for k, v in results["train"].items() if k not in ("wall_seconds", "refit_seconds")}
     results["train"]["refit_log"] = [{k: v for k, v in r.items() if k != "fit_seconds"} for r in results["train"]["refit_log"]]
     return results

@@ -212,8 +212,10 @@ def _results(cfg: RecipeConfig, train, stats, seeds, commit: str) -> dict[str, A
 
 def _baseline_cache(cfg: RecipeConfig, seeds, commit: str) -> BaselineCache:
     """``evaluation.baseline_cache``, keyed by everything the baselines' evaluations depend on (the commit for the code)."""
+    # the protocol's fields the evaluation envs read (make_eval_env_fn), not its training budgets (a BC run's demo steps)
+    protocol = {k: getattr(cfg.protocol, k) for k in ("max_steps", "eval_random_action_prob")}
     fields = {"task": cfg.task.to_dict(), "expert": cfg.expert.to_dict(), "env": cfg.env.to_dict(),
-              "protocol": cfg.protocol.to_dict(), "device": cfg.device, "seeds": list(seeds), "commit": commit}
+              "protocol": protocol, "device": cfg.device, "seeds": list(seeds), "commit": commit}
     return BaselineCache(cfg.evaluation.baseline_cache, fields)
 
 
