@@ -86,14 +86,15 @@ def main(cfg: DictConfig) -> None:
     rows = [*taken.values(), *(run_row(o.job, o.results) for o in outcomes.values() if o.results is not None)]
     write_csv(rows, out / "label_efficiency.csv")
     summary = summarize(rows, bench)
+    parts = run_minutes(rows)  # each task's summed run time
     header = (f"# Label efficiency at equal budgets\n\n{date.today().isoformat()}, commit {_commit()}, "
               f"{len(rows)} runs ({sum(o.reused for o in outcomes.values()) + len(taken)} reused) in {minutes:.1f} min on "
               f"{bench['workers']} worker(s): `python recipes/label_efficiency/label_efficiency.py "
-              + " ".join(sys.argv[1:]) + "`\n\n" + format_run_minutes(run_minutes(rows)))
+              + " ".join(sys.argv[1:]) + "`\n\n" + format_run_minutes(parts))
     (out / "label_efficiency.md").write_text(format_markdown(summary, bench, header))
     write_json(summary, bench, out / "label_efficiency.json", {"date": date.today().isoformat(), "commit": _commit(),
                                                                   "minutes": minutes, "runs": len(rows), "failed": len(failed),
-                                                                  "run_minutes": run_minutes(rows)})
+                                                                  "run_minutes": parts})
     if bench["figures"]:
         make_figures(summary, bench, out / "figures")
     print((out / "label_efficiency.md").read_text())

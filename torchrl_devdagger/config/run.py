@@ -159,10 +159,10 @@ class EvaluationConfig(ConfigBase):
         figures: write ``curves.png`` (the task metric against expert labels: the curve points, the final
             evaluation, the expert's and random policy's levels) and ``queries.png`` (labels and the gate's
             score against collection steps).
-        baseline_cache: a folder where the baselines' evaluations are kept
-            (:class:`~torchrl_devdagger.evaluation.BaselineCache`, keyed by the task, expert, env, protocol,
-            evaluation seeds and git commit), so runs that share them evaluate the expert and the random
-            policy once; ``None``: every run evaluates them. Clear it after changing the code outside git.
+        baseline_cache: a folder where the baselines' evaluations and the diagnostics' held-out states are
+            kept (:class:`~torchrl_devdagger.evaluation.BaselineCache`, keyed by the task, expert, env, the
+            protocol's episode cap and evaluation noise, the seeds and the git commit), so runs that share
+            them compute them once; ``None``: every run evaluates them. Clear it after changing the code outside git.
     """
 
     _group: ClassVar[str] = "evaluation"
