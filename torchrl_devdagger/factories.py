@@ -127,14 +127,14 @@ def make_gate(cfg: GateConfig | Mapping | None = None, *, seed: int = 0, label_b
     label_budget)`` where those are set (``label_budget``: ``collector.label_budget``, a worker's share on workers),
     with ``PacedGate(gate, label_budget, total_steps)`` in place of the fleet gate for ``gate.pace=true``
     (``total_steps``: the env-steps this gate sees, ``collector.total_frames`` or a worker's share).
-    ``action_mapping``: the task's (:func:`probe`), for ``gate=decision`` with ``gate.mapping=null``."""
+    ``action_mapping``: the task's (:func:`probe`), for ``gate=decision`` and ``gate=oracle`` with ``gate.mapping=null``."""
     cfg = gate_config(cfg)
     options = cfg.gate_kwargs()
     if cfg.name in ("beta_mixture", "random"):
         options["seed"] = seed
-    if cfg.name == "decision" and options["mapping"] is None:
+    if cfg.name in ("decision", "oracle") and options["mapping"] is None:
         if action_mapping is None:
-            raise ValueError("gate=decision with gate.mapping=null needs the task's action mapping: pass "
+            raise ValueError(f"gate={cfg.name} with gate.mapping=null needs the task's action mapping: pass "
                              "make_gate(..., action_mapping=probe(task).action_mapping), or set gate.mapping.")
         options["mapping"] = action_mapping
     gate = build_gate(cfg.name, **options)

@@ -36,11 +36,14 @@ ARMS = {
     "ensemble_random": ("devdagger", ("novice=ensemble", "gate=random")),  # the ensemble's own random control
     # its spread's running quantile, paced to the budget's schedule (no burst of near-duplicate states between refits)
     "ensemble_paced": ("devdagger", ("novice=ensemble", "gate=quantile", "gate.std=predictive", "gate.pace=true")),
+    # a bound, not a method: the states where the novice's action is most wrong (read from the expert's label at every
+    # step), paced to the budget; where it does not beat random, no better calibrated score would
+    "oracle_paced": ("devdagger", ("gate=oracle", "gate.pace=true")),
     "bc": ("bc", ()),
     "dagger": ("dagger", ()),
 }
 GATED = ("uncertainty", "decision", "uncertainty_paced", "decision_paced", "decision_paced_margin", "random", "quantile",
-         "quantile_paced", "ensemble", "ensemble_random", "ensemble_paced")
+         "quantile_paced", "ensemble", "ensemble_random", "ensemble_paced", "oracle_paced")
 RATED = ("random", "quantile", "quantile_paced", "ensemble", "ensemble_random", "ensemble_paced")
 #: arm -> the random gate with the same novice, its paired control beside ``random`` (the GP novice's)
 SAME_NOVICE_RANDOM = {"ensemble": "ensemble_random", "ensemble_paced": "ensemble_random"}

@@ -22,6 +22,7 @@ __all__ = [
     "AlwaysGateConfig",
     "NeverGateConfig",
     "DecisionGateConfig",
+    "OracleGateConfig",
     "gate_config",
 ]
 
@@ -30,7 +31,7 @@ GATE_PRIORS = ("total", "latent", None)
 #: Gates with a std and a threshold, which a fleet budget can rank by.
 FLEET_GATES = ("uncertainty", "quantile")
 #: Gates whose threshold a label budget can pace (``gate.pace``).
-PACED_GATES = ("uncertainty", "decision", "quantile")
+PACED_GATES = ("uncertainty", "decision", "quantile", "oracle")
 MAX_GATE_WINDOW = 1_000_000  # the quantile gate's history is allocated in full
 
 
@@ -45,7 +46,7 @@ class GateConfig(ConfigBase):
             threshold first; ``uncertainty`` and ``quantile`` only); ``null``: no budget.
         pace: spend ``collector.label_budget`` over the run: the gate's threshold is scaled up while it is ahead
             of the schedule and down while behind (:class:`~torchrl_devdagger.dagger.PacedGate`; ``uncertainty``,
-            ``decision`` and ``quantile`` only; needs a label budget).
+            ``decision``, ``quantile`` and ``oracle`` only; needs a label budget).
         pace_slack: how far off the schedule (a share of the budget after the warm-up) scales the threshold by e.
         pace_integral: the pacing's integral time constant, a share of the steps after the warm-up (0: none).
     """
@@ -234,6 +235,26 @@ class DecisionGateConfig(GateConfig):
                              "gate.p < 0.5, or gate.units=probability.")
 
 
+@dataclasses.dataclass
+class OracleGateConfig(GateConfig):
+    """A bound, not a method: query iff the novice's action costs more than ``threshold`` against the expert's label,
+    read at every step (:class:`~torchrl_devdagger.dagger.OracleGate`; only the queried states count as labels).
+
+    Attributes:
+        mapping: how the outputs become the action (``discrete``, ``argmax``, ``identity``); ``null``: the task's.
+        threshold: the cost over which the plain rule asks, in the label's units, > 0 (``pace=true`` scales it).
+    """
+
+    name: str = "oracle"
+    mapping: Optional[str] = None
+    threshold: float = 0.1
+
+    def validate(self) -> None:
+        super().validate()
+        self.mapping = check_choice(self.label("mapping"), self.mapping, ("discrete", "argmax", "identity", None))
+        self.threshold = check_positive(self.label("threshold"), self.threshold)
+
+
 _GATES: dict[str, type[GateConfig]] = {
     "uncertainty": UncertaintyGateConfig,
     "always": AlwaysGateConfig,
@@ -242,6 +263,7 @@ _GATES: dict[str, type[GateConfig]] = {
     "random": RandomGateConfig,
     "quantile": QuantileGateConfig,
     "decision": DecisionGateConfig,
+    "oracle": OracleGateConfig,
 }
 #: The gates a recipe takes (``gate.name``).
 GATE_NAMES = tuple(_GATES)

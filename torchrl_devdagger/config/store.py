@@ -20,6 +20,7 @@ from torchrl_devdagger.config.gate import (
     BetaMixtureGateConfig,
     NeverGateConfig,
     DecisionGateConfig,
+    OracleGateConfig,
     QuantileGateConfig,
     RandomGateConfig,
     UncertaintyGateConfig,
@@ -45,6 +46,7 @@ SCHEMAS = {
     ("gate", "always_schema"): AlwaysGateConfig,
     ("gate", "never_schema"): NeverGateConfig,
     ("gate", "decision_schema"): DecisionGateConfig,
+    ("gate", "oracle_schema"): OracleGateConfig,
     ("encoder", "encoder_schema"): EncoderConfig,
     ("logger", "logger_schema"): LoggerConfig,
 }

@@ -4,6 +4,7 @@ from torchrl_devdagger.dagger.budget import LabelBudgetGate, split_budget
 from torchrl_devdagger.dagger.paced import PacedGate
 from torchrl_devdagger.dagger.fleet import FleetGate
 from torchrl_devdagger.dagger.decision_gate import DecisionGate, log_std_over_margin, wrong_action_probability
+from torchrl_devdagger.dagger.oracle_gate import EXPERT_LABEL_KEY, OracleGate, mistake_costs
 from torchrl_devdagger.dagger.collectors import (
     BACKENDS,
     load_worker_query_states,
@@ -65,6 +66,9 @@ __all__ = [
     "sync_policy",
     "LabelBudgetGate",
     "DecisionGate",
+    "EXPERT_LABEL_KEY",
+    "OracleGate",
+    "mistake_costs",
     "wrong_action_probability",
     "log_std_over_margin",
     "split_budget",

@@ -46,6 +46,7 @@ class LabelBudgetGate(Gate):
         self.budget = check_int("collector.label_budget", budget, minimum=0)
         self.spent = 0
         self.decides_takeover = gate.decides_takeover
+        self.reads_expert_label = gate.reads_expert_label
 
     @property
     def remaining(self) -> int:

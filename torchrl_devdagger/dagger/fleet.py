@@ -84,6 +84,7 @@ class FleetGate(Gate):
         self.budget = check_int("gate.fleet_budget", budget, minimum=1)
         self.std_key: NestedKey = gate.std_key
         self.decides_takeover = gate.decides_takeover
+        self.reads_expert_label = gate.reads_expert_label
 
     def _ranks(self, tensordict: TensorDictBase, decision: GateDecision) -> torch.Tensor:
         """Each env's rank (0 first), flattened: flagged envs first, then by ratio, std, index."""

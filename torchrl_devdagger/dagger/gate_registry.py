@@ -5,6 +5,7 @@ from typing import Any
 
 from torchrl_devdagger._validation import check_choice
 from torchrl_devdagger.dagger.decision_gate import DecisionGate
+from torchrl_devdagger.dagger.oracle_gate import OracleGate
 from torchrl_devdagger.dagger.gates import AlwaysQuery, BetaMixtureGate, Gate, NeverQuery, QuantileGate, RandomGate, UncertaintyGate
 
 __all__ = ["GATES", "make_gate"]
@@ -17,12 +18,13 @@ GATES: dict[str, type[Gate]] = {
     "random": RandomGate,
     "quantile": QuantileGate,
     "decision": DecisionGate,
+    "oracle": OracleGate,
 }
 
 
 def make_gate(name: str, **kwargs: Any) -> Gate:
     """Builds a gate by name: ``uncertainty``, ``always``, ``never``, ``beta_mixture``, ``random``, ``quantile``,
-    ``decision``; ``kwargs`` are the gate class's."""
+    ``decision``, ``oracle``; ``kwargs`` are the gate class's."""
     cls = GATES[check_choice("gate.name", name, GATES)]
     try:
         return cls(**kwargs)

@@ -61,6 +61,9 @@ class Gate:
     #: Whether the gate decides the expert's takeover apart from its queries (vanilla DAgger),
     #: so that ``ExpertQueryTransform(execute_expert=False)`` still honours it.
     decides_takeover: bool = False
+    #: Whether the gate reads the expert's label of the step before deciding
+    #: (:class:`~torchrl_devdagger.dagger.OracleGate`): ``ExpertQueryTransform`` hands it over for the decision only.
+    reads_expert_label: bool = False
 
     def decide(self, tensordict: TensorDictBase) -> GateDecision:
         raise NotImplementedError
@@ -239,6 +242,7 @@ class WarmupGate(Gate):
         self.steps = check_int("gate.warmup_steps", steps, minimum=0)
         self.step = 0
         self.decides_takeover = gate.decides_takeover
+        self.reads_expert_label = gate.reads_expert_label
 
     def decide(self, tensordict: TensorDictBase) -> GateDecision:
         warm = self.step < self.steps

@@ -71,6 +71,7 @@ class PacedGate(Gate):
         if not (math.isfinite(self.integral) and self.integral >= 0):
             raise ValueError(f"gate.pace_integral={integral!r} is not allowed: a share of the run's steps, >= 0 (0: none).")
         self.decides_takeover = gate.decides_takeover
+        self.reads_expert_label = gate.reads_expert_label
         self.t = 0  # env-steps seen
         self.spent = 0  # labels given, warm-up included
         self.start: tuple[int, int] | None = None  # (t_0, spent_0) at the first decision after the warm-up

@@ -14,6 +14,7 @@ from torchrl.envs.transforms import Transform
 
 from torchrl_devdagger._validation import check_choice
 from torchrl_devdagger.dagger.gates import Gate
+from torchrl_devdagger.dagger.oracle_gate import EXPERT_LABEL_KEY
 from torchrl_devdagger.dagger.requirements import STEP_COUNT_KEY, has_step_count, missing_step_count_message
 from torchrl_devdagger.experts.reliable import ExpertUnavailableError
 
@@ -309,7 +310,14 @@ class ExpertQueryTransform(Transform):
         command = self._label(expert_td, tensordict.batch_size)
         expert_action = expert_td.get(self.action_key, None)
 
-        decision = self.gate.decide(tensordict)
+        if self.gate.reads_expert_label:  # an oracle's ranking: the label for this decision only, never stored
+            tensordict.set(EXPERT_LABEL_KEY, command)
+            try:
+                decision = self.gate.decide(tensordict)
+            finally:
+                del tensordict[EXPERT_LABEL_KEY]
+        else:
+            decision = self.gate.decide(tensordict)
         if self.execute_expert or self.gate.decides_takeover:
             execute = decision.execute_expert
         else:

@@ -102,7 +102,7 @@ def missing_step_count_message(where: str) -> str:
 
 
 def gate_input_keys(gate: Gate) -> list[tuple[Gate, str, NestedKey]]:
-    """``(gate, attribute, key)`` for each novice entry the gate reads: ``std_key`` and ``prior_key`` of the gate
+    """``(gate, attribute, key)`` for each novice entry the gate reads: ``std_key``, ``prior_key`` and ``loc_key`` of the gate
     and of the gates it wraps (``gate.gate``: :class:`WarmupGate`, :class:`FleetGate`), innermost reader kept."""
     chain, seen = [], set()
     current = gate
@@ -112,7 +112,7 @@ def gate_input_keys(gate: Gate) -> list[tuple[Gate, str, NestedKey]]:
         current = getattr(current, "gate", None)
     found: dict[Any, tuple[Gate, str, NestedKey]] = {}
     for g in reversed(chain):  # innermost first: a FleetGate's std_key is its wrapped gate's
-        for attribute in ("std_key", "prior_key"):
+        for attribute in ("std_key", "prior_key", "loc_key"):
             key = getattr(g, attribute, None)
             if key is not None and unravel_key(key) not in found:
                 found[unravel_key(key)] = (g, attribute, key)

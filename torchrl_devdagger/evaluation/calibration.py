@@ -17,6 +17,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
 from torchrl_devdagger._validation import check_choice, check_int
+from torchrl_devdagger.dagger.oracle_gate import mistake_costs  # the oracle gate's score: one definition
 
 __all__ = [
     "auroc",
@@ -161,32 +162,6 @@ def capture_at(score: torch.Tensor, cost: torch.Tensor, k: float) -> float:
         return float("nan")
     top = torch.sort(-s, stable=True).indices[: math.ceil(float(k) * s.numel())]
     return float(c[top].sum()) / total
-
-
-def mistake_costs(loc: torch.Tensor, target: torch.Tensor, mapping: str = "discrete",
-                  tolerance: float = 0.1) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(weighted, unweighted)`` cost of the novice's action on each row ``[N]``, from its mean ``loc`` and the
-    expert's label ``target`` (``[N, m]``):
-
-    - ``discrete`` (action = sign): a wrong sign costs ``|target|``, how strongly the expert preferred its action;
-    - ``argmax``: a wrong argmax costs the expert's preference for its action over the novice's
-      (``target[expert's] - target[novice's]``: 1 for one-hot labels);
-    - ``identity`` (continuous): ``|loc - target|`` (mean over dims); unweighted: 1 where it exceeds ``tolerance``.
-
-    ``unweighted`` is 1 for a mistake, 0 otherwise.
-    """
-    mapping = check_choice("mapping", mapping, ("discrete", "argmax", "identity"))
-    loc, target = torch.as_tensor(loc, dtype=torch.float64), torch.as_tensor(target, dtype=torch.float64)
-    if mapping == "discrete":
-        wrong = (loc[:, 0] > 0) != (target[:, 0] > 0)
-        return wrong * target[:, 0].abs(), wrong.to(torch.float64)
-    if mapping == "argmax":
-        mine, theirs = loc.argmax(-1, keepdim=True), target.argmax(-1, keepdim=True)
-        wrong = (mine != theirs).reshape(-1)
-        preference = (target.gather(-1, theirs) - target.gather(-1, mine)).reshape(-1)
-        return wrong * preference, wrong.to(torch.float64)
-    error = (loc - target).abs().mean(-1)
-    return error, (error > tolerance).to(torch.float64)
 
 
 def scaled_state_features(states: torch.Tensor, indices: Sequence[int] = (2, 3), scales: Sequence[float] = (100.0, 10.0)) -> torch.Tensor:
