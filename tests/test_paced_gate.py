@@ -147,3 +147,25 @@ def test_a_paced_recipe_run_spends_its_budget_where_the_plain_gate_would_not(tmp
     assert plain["expert_labels"] == warmup, "alpha=5: the plain rule never asks after the warm-up"
     assert warmup + 0.8 * (40 - warmup) <= paced["expert_labels"] <= 40, paced["expert_labels"]
     assert paced["config"]["gate"]["pace"] is True
+
+
+def test_each_step_is_scored_once_and_a_quantile_history_written_once(monkeypatch):
+    calls = {"decide": 0, "log_ratio": 0}
+    for name in calls:
+        original = getattr(DecisionGate, name)
+
+        def counted(self, td, _original=original, _name=name):
+            calls[_name] += 1
+            return _original(self, td)
+
+        monkeypatch.setattr(DecisionGate, name, counted)
+    gate = PacedGate(DecisionGate(p=0.1, mapping="discrete"), budget=5, steps=50)
+    td = TensorDict(loc=torch.tensor([[0.2]]), latent_scale=torch.tensor([[0.5]]), batch_size=[1])
+    one_pass = [gate.decide(td) for _ in range(10)]
+    assert calls == {"decide": 0, "log_ratio": 10}, f"one score per step, no plain decision beside it: {calls}"
+    assert all(float(d.threshold[0]) > 0 for d in one_pass)
+    quantile = QuantileGate(rate=0.1, window=100, min_history=10)
+    paced = PacedGate(quantile, budget=5, steps=50)
+    for value in torch.linspace(0.1, 1.0, 30):
+        paced.decide(_std_td(float(value)))
+    assert quantile.count == 30, f"the quantile history takes each step once: {quantile.count} writes for 30 steps"

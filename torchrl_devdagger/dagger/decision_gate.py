@@ -183,6 +183,14 @@ class DecisionGate(Gate):
         log_p = -math.inf if self.p == 0 else math.log(self.p)
         return log_wrong_action_probability(loc, std, self.mapping, self.tolerance) - log_p
 
+    def log_ratio_and_threshold(self, tensordict: TensorDictBase) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """:meth:`log_ratio` and the threshold :meth:`decide` reports (``p``), without :meth:`decide`'s probability
+        (what a :class:`~torchrl_devdagger.dagger.PacedGate` needs); ``(None, None)`` without the mean or std."""
+        log_ratio = self.log_ratio(tensordict)
+        if log_ratio is None:
+            return None, None
+        return log_ratio, torch.full(tensordict.batch_size, self.p, device=tensordict.device)
+
     def decide(self, tensordict: TensorDictBase) -> GateDecision:
         threshold = torch.full(tensordict.batch_size, self.p, device=tensordict.device)
         score = self.score(tensordict)

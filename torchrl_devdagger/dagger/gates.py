@@ -182,12 +182,29 @@ class UncertaintyGate(Gate):
         if std is None or prior is None:
             query = self._constant(tensordict, True)
             return GateDecision(query, query, self._no_threshold(tensordict))
+        threshold = self._threshold(std, prior, tensordict)
+        query = (std > threshold).any(-1)  # each output against its own threshold
+        return GateDecision(query, query, self._reported(threshold))
+
+    def _threshold(self, std: torch.Tensor, prior: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
         if std.shape[:-1] != tensordict.batch_size:
             raise ValueError(_per_output_error(self.std_key, std, tensordict))
-        threshold = self.alpha * prior
-        query = (std > threshold).any(-1)  # each output against its own threshold
-        # Reported per env: the largest of the outputs' thresholds (the only one with one output).
-        return GateDecision(query, query, threshold[..., 0] if threshold.shape[-1] == 1 else threshold.amax(-1))
+        return self.alpha * prior
+
+    @staticmethod
+    def _reported(threshold: torch.Tensor) -> torch.Tensor:
+        """The threshold reported per env: the largest of the outputs' thresholds (the only one with one output)."""
+        return threshold[..., 0] if threshold.shape[-1] == 1 else threshold.amax(-1)
+
+    def log_ratio_and_threshold(self, tensordict: TensorDictBase) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """:meth:`log_ratio` and the threshold :meth:`decide` reports, from one read of the step (what a
+        :class:`~torchrl_devdagger.dagger.PacedGate` needs); ``(None, None)`` when the std or the prior std is
+        missing."""
+        std = tensordict.get(self.std_key, None)
+        prior = tensordict.get(self.prior_key, None)
+        if std is None or prior is None:
+            return None, None
+        return self._ratio(std, prior).log(), self._reported(self._threshold(std, prior, tensordict))
 
     def ratio(self, tensordict: TensorDictBase) -> torch.Tensor | None:
         """``max_j std_j / (alpha * prior_std_j)`` per env (float64 ``[*batch]``), how far the most uncertain
@@ -198,6 +215,9 @@ class UncertaintyGate(Gate):
         prior = tensordict.get(self.prior_key, None)
         if std is None or prior is None:
             return None
+        return self._ratio(std, prior)
+
+    def _ratio(self, std: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
         std = std.to(torch.float64)
         threshold = (self.alpha * prior.to(torch.float64)).expand_as(std)
         usable = torch.isfinite(threshold) & (threshold > 0) & torch.isfinite(std)

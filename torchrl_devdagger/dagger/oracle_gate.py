@@ -100,6 +100,14 @@ class OracleGate(Gate):
         cost = self.cost(tensordict)
         return None if cost is None else cost.log() - math.log(self.threshold)
 
+    def log_ratio_and_threshold(self, tensordict: TensorDictBase) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """:meth:`log_ratio` and the threshold :meth:`decide` reports, from one cost (what a
+        :class:`~torchrl_devdagger.dagger.PacedGate` needs); ``(None, None)`` without the mean or the label."""
+        log_ratio = self.log_ratio(tensordict)
+        if log_ratio is None:
+            return None, None
+        return log_ratio, torch.full(tensordict.batch_size, self.threshold, device=tensordict.device)
+
     def decide(self, tensordict: TensorDictBase) -> GateDecision:
         threshold = torch.full(tensordict.batch_size, self.threshold, device=tensordict.device)
         cost = self.cost(tensordict)

@@ -103,12 +103,11 @@ class PacedGate(Gate):
     def decide(self, tensordict: TensorDictBase) -> GateDecision:
         if self.start is None:
             self.start = (self.t, self.spent)
-        decision = self.gate.decide(tensordict)
-        log_ratio = self.gate.log_ratio(tensordict)
         log_m = self.log_multiplier()
+        log_ratio, threshold, decision = self._score(tensordict)
         if log_ratio is not None:
-            query = (log_ratio.reshape(tensordict.batch_size) > log_m).to(decision.query.device)
-            decision = GateDecision(query, query, decision.threshold * math.exp(log_m), decision.forced, decision.denied)
+            query = log_ratio.reshape(tensordict.batch_size) > log_m
+            decision = GateDecision(query, query, threshold * math.exp(log_m))
         n = tensordict.batch_size.numel()
         self.t += n
         self.spent += int(decision.query.sum())
@@ -116,6 +115,21 @@ class PacedGate(Gate):
             span = max(1.0, self.integral * max(self.steps - self.start[0], 1))
             self.accumulated = max(-_MAX_EXPONENT, min(_MAX_EXPONENT, self.accumulated + self._error() * n / span))
         return decision
+
+    def _score(self, tensordict: TensorDictBase):
+        """``(log_ratio, threshold, None)``: the wrapped gate's score over its threshold and the threshold it reports;
+        ``(None, None, decision)`` for a step it cannot score (its plain decision). One pass for a stateless gate with
+        ``log_ratio_and_threshold`` (the uncertainty, decision and oracle gates); else ``decide`` then ``log_ratio``
+        (the quantile gate's ``decide`` writes its history once and ``log_ratio`` reads what it computed)."""
+        both = getattr(self.gate, "log_ratio_and_threshold", None)
+        if both is not None:
+            log_ratio, threshold = both(tensordict)
+            if log_ratio is not None:
+                return log_ratio, threshold, None
+            return None, None, self.gate.decide(tensordict)
+        decision = self.gate.decide(tensordict)
+        log_ratio = self.gate.log_ratio(tensordict)
+        return (None, None, decision) if log_ratio is None else (log_ratio, decision.threshold, None)
 
     def state_dict(self) -> dict[str, Any]:
         return {"t": self.t, "spent": self.spent, "start": None if self.start is None else list(self.start),
