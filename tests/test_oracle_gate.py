@@ -89,6 +89,25 @@ def test_paced_it_spends_the_budget_on_the_costliest_mistakes():
     assert chosen.mean() > 1.5 * costs[costs > 0].mean(), "it picks from the costly end"
 
 
+def test_against_the_largest_cost_seen_the_paced_oracle_keeps_to_the_schedule_where_a_fixed_threshold_bursts():
+    torch.manual_seed(1)
+    costs = (torch.rand(1000) * 2.0).tolist()  # every mistake far over a fixed 0.1: the pacing must raise it first
+    fixed = PacedGate(OracleGate("discrete", threshold=0.1), budget=40, steps=1000)
+    largest = PacedGate(OracleGate("discrete"), budget=40, steps=1000)
+    asked = {}
+    for name, gate in (("fixed", fixed), ("largest", largest)):
+        asked[name] = [bool(gate.decide(_step([[1.0]], [[-c]])).query) for c in costs]
+    assert sum(asked["fixed"][:50]) >= 5, "a fixed threshold far below the costs: a burst at the start (schedule: 2)"
+    assert sum(asked["fixed"][50:200]) <= 2, "and then a long wait (schedule: 6)"
+    assert sum(asked["largest"][:50]) <= 3 and sum(asked["largest"][:200]) >= 6, "against the largest cost: on schedule"
+    assert 36 <= sum(asked["largest"]) <= 40
+    chosen = torch.tensor(costs)[torch.tensor(asked["largest"])]
+    assert chosen.mean() > 1.5, f"from the costly end (mean cost 1.0): {float(chosen.mean()):.2f}"
+    restored = OracleGate("discrete")
+    restored.load_state_dict(largest.gate.state_dict())
+    assert restored.largest == largest.gate.largest == pytest.approx(max(costs))
+
+
 def test_the_query_transform_hands_it_the_label_for_the_decision_only():
     env = query_env(OracleGate("discrete", threshold=0.05), ThetaExpert(), seed=1)
     data = env.rollout(60, LeftPolicy(), break_when_any_done=False)
@@ -102,11 +121,12 @@ def test_the_query_transform_hands_it_the_label_for_the_decision_only():
 
 
 def test_options_and_inputs_are_checked_naming_the_field():
-    for options, field in (({"threshold": 0.0}, "gate.threshold"), ({"mapping": "sign"}, "gate.mapping")):
+    for options, field in (({"threshold": 0.0}, "gate.threshold"), ({"mapping": "sign"}, "gate.mapping"),
+                           ({"threshold": None, "pace": False}, "gate.pace=true")):
         with pytest.raises(ValueError, match=field):
             RecipeConfig.from_dict({"gate": {"name": "oracle", **options}})
     with pytest.raises(ValueError, match="action mapping"):
-        make_gate({"name": "oracle"})
+        make_gate({"name": "oracle", "threshold": 0.1})
     gate = make_gate({"name": "oracle", "pace": True, "warmup_steps": 2}, action_mapping="identity", label_budget=9,
                      total_steps=90)
     assert isinstance(gate.gate.gate, PacedGate) and gate.gate.gate.gate.mapping == "identity"

@@ -242,17 +242,26 @@ class OracleGateConfig(GateConfig):
 
     Attributes:
         mapping: how the outputs become the action (``discrete``, ``argmax``, ``identity``); ``null``: the task's.
-        threshold: the cost over which the plain rule asks, in the label's units, > 0 (``pace=true`` scales it).
+        threshold: the cost over which the plain rule asks, in the label's units, > 0; ``null`` (default): the
+            largest cost seen so far, which ``pace=true`` lowers from the top whatever the task's units (needs
+            ``pace=true``: unpaced it would never ask).
     """
 
     name: str = "oracle"
     mapping: Optional[str] = None
-    threshold: float = 0.1
+    threshold: Optional[float] = None
 
     def validate(self) -> None:
         super().validate()
         self.mapping = check_choice(self.label("mapping"), self.mapping, ("discrete", "argmax", "identity", None))
-        self.threshold = check_positive(self.label("threshold"), self.threshold)
+        if self.threshold is None:
+            if not self.pace:
+                raise ValueError("gate=oracle with gate.threshold=null needs gate.pace=true: its threshold is the "
+                                 "largest cost seen so far, which no step exceeds unless a label budget's pacing "
+                                 "lowers it. Set gate.pace=true (and collector.label_budget), or a fixed "
+                                 "gate.threshold > 0.")
+        else:
+            self.threshold = check_positive(self.label("threshold"), self.threshold)
 
 
 _GATES: dict[str, type[GateConfig]] = {

@@ -49,7 +49,7 @@ def mistake_costs(loc: torch.Tensor, target: torch.Tensor, mapping: str = "discr
 
 
 class OracleGate(Gate):
-    """Query iff the novice's action costs more than ``threshold`` against the expert's label: a perfect score.
+    """Query where the novice's action costs the most against the expert's label: a perfect score.
 
     The score is :func:`mistake_costs` of the novice's mean ``"loc"`` against the expert's label of the same state
     (a wrong sign weighted by ``|label|`` for a two-action sign, the expert's preference for an argmax, ``|loc -
@@ -60,10 +60,16 @@ class OracleGate(Gate):
     would. :class:`~torchrl_devdagger.dagger.ExpertQueryTransform` hands it the label (``reads_expert_label``) under
     :data:`EXPERT_LABEL_KEY`. A step without the novice's mean or the label queries.
 
+    The threshold: a fixed cost (``threshold``, in the label's units), or ``None`` (default): the largest cost seen so
+    far, warm-up included. Then :meth:`log_ratio` is ``log(cost / largest) <= 0``, whatever the task's units, and a
+    :class:`~torchrl_devdagger.dagger.PacedGate` lowers the threshold from the top: the costliest mistakes first,
+    no faster than the budget's schedule. (A fixed threshold far below the costs makes the paced gate spend a burst
+    right after the warm-up and then wait with a threshold thousands of times higher.) The plain rule with
+    ``None`` asks only for a non-finite mean, so use it paced. :meth:`state_dict` holds the largest cost.
+
     Args:
         mapping (str): the task's action mapping (``discrete``, ``argmax``, ``identity``; the recipes take the task's).
-        threshold (float): query iff the cost exceeds it, > 0, in the label's units (what a paced gate's threshold
-            starts from; :meth:`log_ratio` is ``log(cost / threshold)``).
+        threshold (float, optional): query iff the cost exceeds it, > 0; ``None``: the largest cost seen so far.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -72,15 +78,18 @@ class OracleGate(Gate):
         >>> td[EXPERT_LABEL_KEY] = torch.tensor([[1.0], [-0.05], [-2.0]])  # right; wrong but cheap; wrong and costly
         >>> gate.decide(td).query
         tensor([False, False,  True])
+        >>> OracleGate(mapping="discrete").log_ratio(td)  # against the largest cost seen: 2.0
+        tensor([   -inf, -3.6889,  0.0000], dtype=torch.float64)
     """
 
     #: ExpertQueryTransform writes the expert's label under EXPERT_LABEL_KEY before :meth:`decide`.
     reads_expert_label = True
 
-    def __init__(self, mapping: str = "discrete", threshold: float = 0.1):
+    def __init__(self, mapping: str = "discrete", threshold: float | None = None):
         self.mapping = check_choice("gate.mapping", mapping, DECISION_MAPPINGS)
-        self.threshold = check_positive("gate.threshold", threshold)
+        self.threshold = None if threshold is None else check_positive("gate.threshold", threshold)
         self.loc_key: NestedKey = "loc"
+        self.largest = 0.0  # the largest finite cost seen (threshold=None)
 
     def cost(self, tensordict: TensorDictBase) -> torch.Tensor | None:
         """The novice's mistake cost per env (float64 ``[*batch]``; ``inf`` for a non-finite mean), or ``None``
@@ -94,25 +103,48 @@ class OracleGate(Gate):
         finite = torch.isfinite(loc).all(-1)
         return torch.where(finite, cost, math.inf).reshape(batch)
 
-    def log_ratio(self, tensordict: TensorDictBase) -> torch.Tensor | None:
-        """``log(cost / threshold)`` per env (``-inf`` where the action is right, > 0 where the plain rule asks), or
-        ``None`` when the mean or the label is missing."""
+    def _scored(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, float] | None:
+        """``(cost, log_ratio, threshold)`` of this step, the largest cost updated first; ``None`` without inputs."""
         cost = self.cost(tensordict)
-        return None if cost is None else cost.log() - math.log(self.threshold)
+        if cost is None:
+            return None
+        if self.threshold is None:
+            finite = cost[torch.isfinite(cost)]
+            if finite.numel():
+                self.largest = max(self.largest, float(finite.max()))
+            threshold = self.largest
+        else:
+            threshold = self.threshold
+        log_ratio = torch.full_like(cost, -math.inf)
+        if threshold > 0:
+            log_ratio = torch.where(cost > 0, cost.log() - math.log(threshold), log_ratio)
+        return cost, log_ratio, threshold
+
+    def log_ratio(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        """``log(cost / threshold)`` per env (``-inf`` where the action is right, ``+inf`` for a non-finite mean, > 0
+        where the plain rule asks), or ``None`` when the mean or the label is missing. Updates the largest cost."""
+        scored = self._scored(tensordict)
+        return None if scored is None else scored[1]
 
     def log_ratio_and_threshold(self, tensordict: TensorDictBase) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """:meth:`log_ratio` and the threshold :meth:`decide` reports, from one cost (what a
         :class:`~torchrl_devdagger.dagger.PacedGate` needs); ``(None, None)`` without the mean or the label."""
-        log_ratio = self.log_ratio(tensordict)
-        if log_ratio is None:
+        scored = self._scored(tensordict)
+        if scored is None:
             return None, None
-        return log_ratio, torch.full(tensordict.batch_size, self.threshold, device=tensordict.device)
+        return scored[1], torch.full(tensordict.batch_size, scored[2], device=tensordict.device)
 
     def decide(self, tensordict: TensorDictBase) -> GateDecision:
-        threshold = torch.full(tensordict.batch_size, self.threshold, device=tensordict.device)
-        cost = self.cost(tensordict)
-        if cost is None:
+        scored = self._scored(tensordict)
+        if scored is None:
             query = self._constant(tensordict, True)
-            return GateDecision(query, query, threshold)
-        query = (cost > self.threshold).to(tensordict.device)
-        return GateDecision(query, query, threshold)
+            return GateDecision(query, query, torch.full(tensordict.batch_size, math.nan, device=tensordict.device))
+        cost, _, threshold = scored
+        query = (cost > threshold).to(tensordict.device)
+        return GateDecision(query, query, torch.full(tensordict.batch_size, threshold, device=tensordict.device))
+
+    def state_dict(self) -> dict[str, float]:
+        return {"largest": self.largest}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.largest = float(state.get("largest", 0.0))

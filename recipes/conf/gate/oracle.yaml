@@ -1,12 +1,13 @@
-# A bound, not a method: query iff the novice's action costs more than `threshold` against the expert's label,
-# which this gate reads at every step (a real expert would have to label every state); only the states it queries
-# count as labels. With pace=true and a label budget: the states where the novice is most wrong, at the budget's
-# schedule (what a perfectly calibrated score would pick). Fields and defaults: torchrl_devdagger.config.OracleGateConfig.
+# A bound, not a method: query where the novice's action costs the most against the expert's label, which this gate
+# reads at every step (a real expert would have to label every state); only the states it queries count as labels.
+# Paced to a label budget: the costliest mistakes first, at the budget's schedule (what a perfectly calibrated score
+# would pick). Fields and defaults: torchrl_devdagger.config.OracleGateConfig.
 defaults:
   - oracle_schema
   - _self_
 
 name: oracle
 warmup_steps: 20
+pace: true               # threshold=null needs it: the pacing lowers the largest cost seen until the budget is spent
 mapping: null            # the task's action mapping
-threshold: 0.1           # in the label's units; pace=true scales it to keep to the budget
+threshold: null          # the largest cost seen so far (scale-free); a number: a fixed cost in the label's units
