@@ -26,16 +26,8 @@ from torchrl_devdagger.dagger.gates import (
     UncertaintyGate,
     WarmupGate,
 )
-from torchrl_devdagger.dagger.learners import (
-    TRAIN_FEATURE_SCHEDULES,
-    ActionFromLoc,
-    EnsembleLearner,
-    GPLearner,
-    MLPLearner,
-    NoviceLearner,
-    flip_width,
-    negate,
-)
+from torchrl_devdagger.dagger.learners import TRAIN_FEATURE_SCHEDULES, GPLearner, NoviceLearner, flip_width, negate
+from torchrl_devdagger.dagger.nn_learners import ActionFromLoc, EnsembleLearner, MLPLearner
 from torchrl_devdagger.dagger.query_transform import ExpertQueryTransform
 from torchrl_devdagger.dagger.state_estimate import FrameStore, StateEstimateLearner
 from torchrl_devdagger.dagger.resume import EnvSnapshot, find_transform
