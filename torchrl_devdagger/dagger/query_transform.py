@@ -59,6 +59,10 @@ class ExpertQueryTransform(Transform):
     ``on_expert_failure="raise"`` propagates the error at once. Any other error of the expert
     always propagates.
 
+    A gate whose ``reads_expert_label`` is true (:class:`~torchrl_devdagger.dagger.OracleGate`, a bound for
+    benchmarks) finds the expert's label of the step under ``EXPERT_LABEL_KEY`` while it decides; the entry
+    is removed before the env steps, so it is never collected.
+
     The gate's and the expert's state (warm-up count, quantile history, random generator, the
     PID's integral) travel with the transform's ``state_dict()`` as its extra state, so that
     ``env.state_dict()`` and a TorchRL collector's ``state_dict()`` hold them, from collector
@@ -310,7 +314,7 @@ class ExpertQueryTransform(Transform):
         command = self._label(expert_td, tensordict.batch_size)
         expert_action = expert_td.get(self.action_key, None)
 
-        if self.gate.reads_expert_label:  # an oracle's ranking: the label for this decision only, never stored
+        if getattr(self.gate, "reads_expert_label", False):  # an oracle's ranking: the label for this decision only, never stored
             tensordict.set(EXPERT_LABEL_KEY, command)
             try:
                 decision = self.gate.decide(tensordict)
