@@ -17,6 +17,7 @@ from torch import nn
 import torchrl_devdagger.modules.gp.fitting as gp_fitting_mod
 import torchrl_devdagger.modules.gp.model as gp_model_mod
 from torchrl_devdagger.modules.gp.fitting import collapsed_outputs
+from torchrl_devdagger.modules.gp.predictor_base import MIN_VARIANCE
 from torchrl_devdagger.modules.gp.standardization import rescale_hyperparameters
 from torchrl_devdagger.modules.gp.training_set import training_features
 from torchrl_devdagger.modules import (
@@ -324,6 +325,28 @@ def test_linear_mean_extrapolates_linear_function():
     xt = torch.cat([X.to(F64), far])
     torch.testing.assert_close(lin.predict(xt)[1], const.predict(xt)[1], atol=1e-12, rtol=1e-12)
     torch.testing.assert_close(lin.predict(xt)[2], const.predict(xt)[2], atol=1e-12, rtol=1e-12)
+
+
+def test_an_outputscale_that_underflowed_to_zero_predicts_the_mean_function_not_nan():
+    # a fit can leave the raw outputscale so low that its softplus is exactly 0 (seen from pixels on a mirror pair of
+    # labels); the predictors divide by the outputscale, so they folded it to nan
+    X = torch.tensor([[-0.06, 2.66], [0.07, -2.58]], dtype=F64)
+    Y = torch.tensor([[0.0028], [-0.0028]], dtype=F64)
+    for kind in ("exact", "sparse"):
+        policy = GPPolicy(2, mean="linear", capacity=8, **({"max_exact_points": 1, "inducing_points": 1} if kind == "sparse" else {}))
+        policy.set_data(X, Y)
+        with torch.no_grad():
+            policy.gp.covar_module.raw_outputscale.fill_(-1e4)
+        assert float(policy.gp.covar_module.outputscale.detach()) == 0.0
+        far = torch.tensor([[8.5, 17.3], [0.0, 0.0]], dtype=F64)
+        loc, scale, latent = policy.predict(far)
+        assert torch.isfinite(loc).all() and torch.isfinite(scale).all() and torch.isfinite(latent).all(), kind
+        h = policy.gp.hyperparameters()
+        w = h["weights"][0] / policy.input_std  # the linear mean in raw units
+        mean = policy.target_mean + policy.target_std * (h["bias"][0] + ((far - policy.input_mean) * w).sum(-1, keepdim=True))
+        torch.testing.assert_close(loc, mean.to(loc.dtype), rtol=1e-6, atol=1e-9)
+        floor = math.sqrt(MIN_VARIANCE) * float(policy.target_std)  # the latent variance's lower clamp
+        assert (latent <= 1.01 * floor).all(), f"no signal variance: the latent std at its floor {floor}, got {latent}"
 
 
 def test_an_outputscale_floor_keeps_the_latent_std_where_a_linear_mean_explains_the_labels(tmp_path):

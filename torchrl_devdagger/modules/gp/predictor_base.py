@@ -3,10 +3,15 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["PredictorBase", "MIN_VARIANCE", "cached_tensor_bytes"]
+__all__ = ["PredictorBase", "MIN_VARIANCE", "MIN_OUTPUTSCALE_TO_NOISE", "cached_tensor_bytes"]
 
 #: GPyTorch's smallest variance for float64 (``gpytorch.settings.min_variance``), in standardized units.
 MIN_VARIANCE = 1e-10
+#: The smallest outputscale a predictor folds, as a share of the noise. A fit can drive the outputscale's raw
+#: parameter so low that its softplus is exactly 0 (a mirror pair of labels that a linear mean explains), and the
+#: predictors divide by it; at this floor they give the mean function and a latent std of about 0 instead of nan.
+#: It is far below any collapsed outputscale measured (1e-12 to 5e-10 against a noise of 3e-6 to 6e-6).
+MIN_OUTPUTSCALE_TO_NOISE = 1e-12
 
 
 def cached_tensor_bytes(obj: object) -> int:
@@ -37,6 +42,7 @@ class PredictorBase:
         input_mean, input_std = input_mean.to(dt), input_std.to(dt)
         target_mean, target_std = target_mean.to(dt), target_std.to(dt)
         lengthscale, outputscale, noise = lengthscale.to(dt), outputscale.to(dt), noise.to(dt)
+        outputscale = torch.maximum(outputscale, noise * MIN_OUTPUTSCALE_TO_NOISE)  # an underflowed 0: no division by 0
         # a = (f - mu_x) / (sd_x * ls) = f * inv_scale - shift, per output: [m, d]
         inv_scale = 1.0 / (input_std.unsqueeze(0) * lengthscale)
         shift = input_mean.unsqueeze(0) * inv_scale
