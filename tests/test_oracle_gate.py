@@ -75,6 +75,9 @@ def test_the_plain_rule_asks_over_its_threshold_and_where_it_cannot_score():
     no_label = TensorDict(loc=torch.ones(2, 1), batch_size=[2])
     assert gate.decide(no_label).query.all() and gate.log_ratio(no_label) is None
     assert gate.log_ratio(_step([[0.3]], [[1.0]])).item() == -math.inf, "a right action never ranks"
+    fresh = OracleGate("discrete")  # the largest cost: none seen yet
+    assert fresh.log_ratio(_step([[math.nan], [0.3]], [[1.0], [1.0]])).tolist() == [math.inf, -math.inf], \
+        "a broken mean ranks first even before any mistake has been seen"
 
 
 def test_paced_it_spends_the_budget_on_the_costliest_mistakes():

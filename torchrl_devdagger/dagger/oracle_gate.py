@@ -115,9 +115,10 @@ class OracleGate(Gate):
             threshold = self.largest
         else:
             threshold = self.threshold
-        log_ratio = torch.full_like(cost, -math.inf)
         if threshold > 0:
-            log_ratio = torch.where(cost > 0, cost.log() - math.log(threshold), log_ratio)
+            log_ratio = torch.where(cost > 0, cost.log() - math.log(threshold), -math.inf)
+        else:  # no finite mistake seen yet: a positive cost is a non-finite mean's
+            log_ratio = torch.where(cost > 0, math.inf, -math.inf).to(cost.dtype)
         return cost, log_ratio, threshold
 
     def log_ratio(self, tensordict: TensorDictBase) -> torch.Tensor | None:

@@ -71,6 +71,7 @@ class PacedGate(Gate):
         if not (math.isfinite(self.integral) and self.integral >= 0):
             raise ValueError(f"gate.pace_integral={integral!r} is not allowed: a share of the run's steps, >= 0 (0: none).")
         self.decides_takeover = gate.decides_takeover
+        self._one_pass = getattr(gate, "log_ratio_and_threshold", None)  # the score and threshold from one read
         self.reads_expert_label = gate.reads_expert_label
         self.t = 0  # env-steps seen
         self.spent = 0  # labels given, warm-up included
@@ -121,9 +122,8 @@ class PacedGate(Gate):
         ``(None, None, decision)`` for a step it cannot score (its plain decision). One pass for a stateless gate with
         ``log_ratio_and_threshold`` (the uncertainty, decision and oracle gates); else ``decide`` then ``log_ratio``
         (the quantile gate's ``decide`` writes its history once and ``log_ratio`` reads what it computed)."""
-        both = getattr(self.gate, "log_ratio_and_threshold", None)
-        if both is not None:
-            log_ratio, threshold = both(tensordict)
+        if self._one_pass is not None:
+            log_ratio, threshold = self._one_pass(tensordict)
             if log_ratio is not None:
                 return log_ratio, threshold, None
             return None, None, self.gate.decide(tensordict)
