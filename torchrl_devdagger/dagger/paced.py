@@ -41,7 +41,8 @@ class PacedGate(Gate):
 
     Args:
         gate (Gate): a gate with ``log_ratio(tensordict)`` (:class:`~torchrl_devdagger.dagger.UncertaintyGate`,
-            :class:`~torchrl_devdagger.dagger.DecisionGate`, :class:`~torchrl_devdagger.dagger.QuantileGate`).
+            :class:`~torchrl_devdagger.dagger.DecisionGate`, :class:`~torchrl_devdagger.dagger.QuantileGate`,
+            :class:`~torchrl_devdagger.dagger.OracleGate`).
         budget (int): the labels to spread, warm-up included, >= 1 (``collector.label_budget``; a worker's share).
         steps (int): the env-steps the gate will see, >= 1 (``collector.total_frames``; a worker's share).
         slack (float): ``tau`` as a share of the budget left after the warm-up, > 0 (``gate.pace_slack``).
@@ -61,7 +62,7 @@ class PacedGate(Gate):
         if not callable(getattr(gate, "log_ratio", None)):
             raise TypeError(
                 f"gate.pace=true needs a gate with a score over its threshold (log_ratio), as the uncertainty, "
-                f"decision and quantile gates have; got {type(gate).__name__}."
+                f"decision, quantile and oracle gates have; got {type(gate).__name__}."
             )
         self.gate = gate
         self.budget = check_int("collector.label_budget", budget, minimum=1)
