@@ -463,6 +463,33 @@ def test_restart_collapsed_leaves_an_output_with_constant_targets_alone(monkeypa
     assert len(calls) == 1 and "re-fitted" not in r.message
 
 
+def test_constant_outputs_prior_keeps_the_std_of_an_output_whose_labels_never_vary():
+    # mountain car's warm-up: every label is one action, so every output of the one-hot is constant
+    torch.manual_seed(0)
+    X = 0.1 * torch.randn(12, 2)
+    Y = torch.zeros(12, 3)
+    Y[:, 2] = 1.0
+    Y[:6, 0] = torch.linspace(0.0, 1.0, 6)  # output 0 varies: it is fitted either way
+    near, far = torch.zeros(1, 2), torch.full((1, 2), 5.0)
+    stds = {}
+    for mode in ("fit", "prior"):
+        p = GPPolicy(2, 3, mean="linear", action_mapping="argmax", constant_outputs=mode)
+        p.set_data(X, Y)
+        r = p.fit()
+        assert r.success and (("[1, 2] with all-equal labels" in r.message) == (mode == "prior"))
+        out = {k: p(TensorDict(observation=x, batch_size=[1])) for k, x in (("near", near), ("far", far))}
+        assert torch.allclose(out["far"]["loc"][0, 1:], torch.tensor([0.0, 1.0]), atol=1e-6)  # the mean is fitted
+        stds[mode] = {k: v["latent_scale"][0] for k, v in out.items()}
+        p.fit()  # a warm refit keeps it so
+        assert torch.allclose(p(TensorDict(observation=far, batch_size=[1]))["latent_scale"][0], stds[mode]["far"], rtol=1e-4)
+    # fitted, the constant outputs' std is ~0 everywhere; with the prior it is the prior's far from the labels
+    assert (stds["fit"]["far"][1:] < 1e-3).all()
+    assert (stds["prior"]["far"][1:] > 0.9).all() and (stds["prior"]["near"][1:] < 0.5).all()
+    assert torch.allclose(stds["prior"]["far"][0], stds["fit"]["far"][0])  # a varying output is untouched
+    with pytest.raises(ValueError, match=r"constant_outputs.*'sometimes'.*'fit', 'prior'"):
+        GPPolicy(2, constant_outputs="sometimes")
+
+
 # --------------------------------------------------------------------------------------- errors
 def test_non_finite_input_raises_naming_the_key():
     policy, _, _ = _fitted(n=10)

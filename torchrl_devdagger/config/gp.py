@@ -11,6 +11,7 @@ from torchrl_devdagger.config._base import ConfigBase, check_numbers
 __all__ = [
     "GPConfig",
     "ACTION_MAPPINGS",
+    "CONSTANT_OUTPUTS",
     "GP_MEANS",
     "GP_OBJECTIVES",
     "INPUT_NORMALIZATIONS",
@@ -29,6 +30,8 @@ __all__ = [
 #:   ``[*batch, K]``); needs ``action_dim == K >= 2``.
 ACTION_MAPPINGS = ("identity", "discrete", "argmax")
 GP_MEANS = ("constant", "linear")
+#: What an output whose labels are all equal keeps after a fit (``GPConfig.constant_outputs``).
+CONSTANT_OUTPUTS = ("fit", "prior")
 GP_OBJECTIVES = ("fast", "gpytorch")
 INPUT_NORMALIZATIONS = ("data", "none")
 LENGTHSCALE_PRIORS = ("default", None)
@@ -67,6 +70,11 @@ class GPConfig(ConfigBase):
             (``fit_iterations``), and keep, output by output, whichever fit has the higher marginal likelihood:
             a warm start cannot leave that optimum once the data has outgrown it. An output whose targets are
             all equal (an action the expert never uses) is left as it is: it has nothing but noise to fit.
+        constant_outputs: what an output whose labels are all equal (to rounding) keeps after a fit: ``fit``
+            (the fitted hyperparameters: the marginal likelihood drives its outputscale to ~0, so its std is ~0
+            everywhere, as if the expert could act in no other way anywhere) or ``prior`` (the initial
+            outputscale, lengthscales and noise, the mean still fitted: its std is small near the labelled states
+            and grows back to the prior's away from them). Mountain car's warm-up labels are all one action.
         fit_tolerance_grad: L-BFGS gradient tolerance.
         fit_tolerance_change: L-BFGS tolerance on loss and parameter changes.
         adam_iterations: steps of the Adam fallback.
@@ -107,6 +115,7 @@ class GPConfig(ConfigBase):
     fit_iterations: int = 100
     warm_fit_iterations: int = 5
     restart_collapsed: bool = False
+    constant_outputs: str = "fit"
     fit_tolerance_grad: float = 1e-5
     fit_tolerance_change: float = 1e-7
     adam_iterations: int = 150
@@ -168,6 +177,7 @@ class GPConfig(ConfigBase):
         self.fit_iterations = check_int(name("fit_iterations"), self.fit_iterations, minimum=1)
         self.warm_fit_iterations = check_int(name("warm_fit_iterations"), self.warm_fit_iterations, minimum=1)
         self.restart_collapsed = check_bool(name("restart_collapsed"), self.restart_collapsed)
+        self.constant_outputs = check_choice(name("constant_outputs"), self.constant_outputs, CONSTANT_OUTPUTS)
         self.fit_tolerance_grad = check_positive(name("fit_tolerance_grad"), self.fit_tolerance_grad)
         self.fit_tolerance_change = check_positive(name("fit_tolerance_change"), self.fit_tolerance_change)
         self.adam_iterations = check_int(name("adam_iterations"), self.adam_iterations, minimum=1)

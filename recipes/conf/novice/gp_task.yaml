@@ -16,6 +16,7 @@ initial_lengthscale: null
 fit_iterations: 50
 warm_fit_iterations: 20
 restart_collapsed: true      # an output stuck explaining everything as noise is re-fitted afresh (kept if its MLL is higher)
+constant_outputs: prior      # an output whose labels are all equal keeps the prior's std away from them (not ~0 everywhere)
 fit_subset: 500              # hyperparameters on the exact MLL of 500 random points; predictions use all of them
 pixels:                      # a visual novice: the GP on the encoder's latents
   mean: constant

@@ -163,6 +163,29 @@ def _restart_collapsed(policy, params, Z, Yt, jitter: float, objective: str, war
     )
 
 
+def keep_prior_for_constant_outputs(policy, Y: torch.Tensor) -> list[int]:
+    """Gives each output of ``policy`` whose targets ``Y`` ``[n, m]`` are all equal (to rounding) the initial
+    outputscale, lengthscales and noise (``constant_outputs="prior"``); its mean keeps the fit. Returns those outputs.
+
+    The marginal likelihood of labels that never vary is highest with no signal at all (outputscale ~0), which makes
+    the output's std ~0 everywhere. With the prior's hyperparameters the std is small only near the labelled states.
+    """
+    constant = Y.amax(0) - Y.amin(0) <= 1e-12 * Y.abs().amax(0).clamp_min(1.0)
+    outputs = constant.nonzero().flatten().tolist()
+    if not outputs:
+        return outputs
+    gp = policy.gp
+    fresh = build_gp(policy.options, policy.input_dim, policy.action_dim).to(Y.device)
+    initial = dict(fresh.named_parameters())
+    which = constant.to(Y.device)
+    with torch.no_grad():
+        for name, p in gp.named_parameters():
+            if name.startswith("mean_module") or p.dim() == 0 or p.shape[0] != which.numel():
+                continue
+            p.copy_(torch.where(which.view(-1, *([1] * (p.dim() - 1))), initial[name].to(p), p))
+    return outputs
+
+
 def restore_parameters(params: list[torch.Tensor], values: list[torch.Tensor]) -> None:
     """Copies ``values`` into ``params`` (no grad)."""
     with torch.no_grad():
@@ -400,6 +423,11 @@ def fit_hyperparameters(
             if restart is not None:
                 accepted = (accepted[0], accepted[1], restart[0], accepted[3])
                 restart_note = restart[1]
+        if accepted is not None and options.constant_outputs == "prior":
+            constant = keep_prior_for_constant_outputs(policy, Y)
+            if constant:
+                note = f"output(s) {constant} with all-equal labels keep the prior's outputscale, lengthscales and noise"
+                restart_note = note if restart_note is None else f"{restart_note}; {note}"
     finally:
         gp.eval()
 
