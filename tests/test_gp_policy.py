@@ -490,6 +490,30 @@ def test_constant_outputs_prior_keeps_the_std_of_an_output_whose_labels_never_va
         GPPolicy(2, constant_outputs="sometimes")
 
 
+def test_constant_outputs_prior_an_output_that_starts_to_vary_starts_from_the_prior(monkeypatch):
+    # its labels' std is 0.2 now: the prior re-expressed in the new units would start at outputscale 25
+    torch.manual_seed(0)
+    X = 0.1 * torch.randn(20, 2)
+    Y = torch.zeros(20, 2)
+    Y[:, 0] = torch.linspace(0.0, 1.0, 20)
+    p = GPPolicy(2, 2, mean="linear", action_mapping="argmax", constant_outputs="prior")
+    p.set_data(X[:10], Y[:10])
+    p.fit()
+    prior_scale = float(p.gp.hyperparameters()["outputscale"][1].detach())
+    Y[18:, 1] = 1.0
+    p.set_data(X, Y)
+    starts = []
+
+    def recording(loss, params, **kwargs):  # the starting point of the fit, not optimized
+        starts.append(p.gp.hyperparameters()["outputscale"].detach().clone())
+        return float(loss()), 0
+
+    monkeypatch.setattr(gp_fitting_mod, "optimize", recording)
+    p.fit()
+    assert len(starts) == 1 and starts[0][1] == pytest.approx(prior_scale)
+    assert starts[0][0] != pytest.approx(prior_scale)  # a fitted output keeps its warm start
+
+
 # --------------------------------------------------------------------------------------- errors
 def test_non_finite_input_raises_naming_the_key():
     policy, _, _ = _fitted(n=10)

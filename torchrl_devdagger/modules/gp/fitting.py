@@ -163,6 +163,32 @@ def _restart_collapsed(policy, params, Z, Yt, jitter: float, objective: str, war
     )
 
 
+def _prior_parameters(policy) -> dict[str, torch.Tensor]:
+    """The initial values of the per-output kernel and noise parameters of ``policy``'s GP, by name (not the mean's)."""
+    fresh = build_gp(policy.options, policy.input_dim, policy.action_dim)
+    m = policy.action_dim
+    return {name: p.detach().to(policy.train_targets) for name, p in fresh.named_parameters()
+            if not name.startswith("mean_module") and p.dim() > 0 and p.shape[0] == m}
+
+
+def _set_prior(gp, prior: dict[str, torch.Tensor], which: torch.Tensor) -> None:
+    """Copies the ``prior`` values into the outputs ``which`` (``[m]`` bool) of ``gp`` (no grad)."""
+    with torch.no_grad():
+        for name, p in gp.named_parameters():
+            if name in prior:
+                p.copy_(torch.where(which.view(-1, *([1] * (p.dim() - 1))), prior[name], p))
+
+
+def _at_prior(gp, prior: dict[str, torch.Tensor]) -> torch.Tensor:
+    """``[m]`` bool: the outputs of ``gp`` whose kernel and noise parameters are exactly the ``prior`` values."""
+    same = None
+    for name, p in gp.named_parameters():
+        if name in prior:
+            eq = (p.detach() == prior[name]).reshape(p.shape[0], -1).all(-1)
+            same = eq if same is None else same & eq
+    return same
+
+
 def keep_prior_for_constant_outputs(policy, Y: torch.Tensor) -> list[int]:
     """Gives each output of ``policy`` whose targets ``Y`` ``[n, m]`` are all equal (to rounding) the initial
     outputscale, lengthscales and noise (``constant_outputs="prior"``); its mean keeps the fit. Returns those outputs.
@@ -172,17 +198,8 @@ def keep_prior_for_constant_outputs(policy, Y: torch.Tensor) -> list[int]:
     """
     constant = Y.amax(0) - Y.amin(0) <= 1e-12 * Y.abs().amax(0).clamp_min(1.0)
     outputs = constant.nonzero().flatten().tolist()
-    if not outputs:
-        return outputs
-    gp = policy.gp
-    fresh = build_gp(policy.options, policy.input_dim, policy.action_dim).to(Y.device)
-    initial = dict(fresh.named_parameters())
-    which = constant.to(Y.device)
-    with torch.no_grad():
-        for name, p in gp.named_parameters():
-            if name.startswith("mean_module") or p.dim() == 0 or p.shape[0] != which.numel():
-                continue
-            p.copy_(torch.where(which.view(-1, *([1] * (p.dim() - 1))), initial[name].to(p), p))
+    if outputs:
+        _set_prior(policy.gp, _prior_parameters(policy), constant)
     return outputs
 
 
@@ -365,9 +382,15 @@ def fit_hyperparameters(
         Y = policy.train_targets[:n]
         new_stats = (*input_statistics(F, options), *target_statistics(Y, options))
         if int(policy.num_fits) > 0:
+            # outputs that kept the prior at the last fit (constant_outputs="prior"): the prior is in standardized
+            # units, so they start from it again rather than from it re-expressed in the new units
+            prior = _prior_parameters(policy) if options.constant_outputs == "prior" else None
+            at_prior = None if prior is None else _at_prior(gp, prior)
             # warm start from the previous hyperparameters in output units: the new statistics
             # re-express the previous optimum instead of silently changing it
             rescale_hyperparameters(gp, options, old_stats, new_stats)
+            if at_prior is not None and bool(at_prior.any()):
+                _set_prior(gp, prior, at_prior)
         for name, val in zip(STATISTICS, new_stats):
             getattr(policy, name).copy_(val)
         x_mean, x_std, y_mean, y_std = new_stats
