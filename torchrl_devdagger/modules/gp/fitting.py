@@ -189,17 +189,18 @@ def _at_prior(gp, prior: dict[str, torch.Tensor]) -> torch.Tensor:
     return same
 
 
-def keep_prior_for_constant_outputs(policy, Y: torch.Tensor) -> list[int]:
+def keep_prior_for_constant_outputs(policy, Y: torch.Tensor, prior: dict[str, torch.Tensor] | None = None) -> list[int]:
     """Gives each output of ``policy`` whose targets ``Y`` ``[n, m]`` are all equal (to rounding) the initial
     outputscale, lengthscales and noise (``constant_outputs="prior"``); its mean keeps the fit. Returns those outputs.
 
     The marginal likelihood of labels that never vary is highest with no signal at all (outputscale ~0), which makes
     the output's std ~0 everywhere. With the prior's hyperparameters the std is small only near the labelled states.
+    ``prior``: the initial values, if already built.
     """
     constant = Y.amax(0) - Y.amin(0) <= 1e-12 * Y.abs().amax(0).clamp_min(1.0)
     outputs = constant.nonzero().flatten().tolist()
     if outputs:
-        _set_prior(policy.gp, _prior_parameters(policy), constant)
+        _set_prior(policy.gp, _prior_parameters(policy) if prior is None else prior, constant)
     return outputs
 
 
@@ -381,10 +382,10 @@ def fit_hyperparameters(
         F = training_features(policy) if features is None else features.detach().to(torch.float64)
         Y = policy.train_targets[:n]
         new_stats = (*input_statistics(F, options), *target_statistics(Y, options))
+        prior = _prior_parameters(policy) if options.constant_outputs == "prior" else None
         if int(policy.num_fits) > 0:
             # outputs that kept the prior at the last fit (constant_outputs="prior"): the prior is in standardized
             # units, so they start from it again rather than from it re-expressed in the new units
-            prior = _prior_parameters(policy) if options.constant_outputs == "prior" else None
             at_prior = None if prior is None else _at_prior(gp, prior)
             # warm start from the previous hyperparameters in output units: the new statistics
             # re-express the previous optimum instead of silently changing it
@@ -447,7 +448,7 @@ def fit_hyperparameters(
                 accepted = (accepted[0], accepted[1], restart[0], accepted[3])
                 restart_note = restart[1]
         if accepted is not None and options.constant_outputs == "prior":
-            constant = keep_prior_for_constant_outputs(policy, Y)
+            constant = keep_prior_for_constant_outputs(policy, Y, prior)
             if constant:
                 note = f"output(s) {constant} with all-equal labels keep the prior's outputscale, lengthscales and noise"
                 restart_note = note if restart_note is None else f"{restart_note}; {note}"
