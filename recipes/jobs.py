@@ -3,7 +3,9 @@
 A :class:`Job` is one training run of a recipe config (``recipes/conf``, run by ``recipes/devdagger/devdagger.py``) or one evaluation of a
 baseline policy (the PID expert, a random policy). :func:`run_jobs` runs them on a pool of
 ``spawn``-ed processes (one core each by default), longest first, and reuses every job whose
-``results.json`` already exists (each run's output goes to its ``run.log``), so a killed table is continued by running it again. A job can
+``results.json`` already exists (each run's output goes to its ``run.log``), so a killed table is continued by running it again. Each
+run records what defines it (recipe, baseline, overrides) in its ``job.json``; a finished or half-done run whose
+record differs from the job asking for it is refused, not reused. A job can
 depend on a group of other jobs: its ``gate.rate`` is then set to the query rate that group
 measured (a random or budgeted gate at DevDAgger's rate). A job that fails does not stop the
 others; its error is returned with the results.
@@ -29,9 +31,10 @@ from torchrl_devdagger.config import RecipeConfig
 from torchrl_devdagger.evaluation import evaluate_policy
 from torchrl_devdagger.factories import eval_seeds, make_eval_env_fn, make_expert
 
-__all__ = ["Job", "JobOutcome", "run_job", "run_jobs", "gated_query_rate", "BASELINES"]
+__all__ = ["Job", "JobOutcome", "run_job", "run_jobs", "gated_query_rate", "check_reusable", "BASELINES", "JOB_RECORD"]
 
 BASELINES = ("expert", "random")
+JOB_RECORD = "job.json"  # in each run folder: what defines the run, checked before it is reused or resumed
 
 
 @dataclass(frozen=True)
@@ -81,6 +84,42 @@ def gated_query_rate(results: Sequence[Mapping[str, Any]]) -> float:
     return sum(rates) / len(rates) if rates else math.nan
 
 
+def _record(job: Job) -> dict[str, Any]:
+    return {"recipe": job.recipe, "baseline": job.baseline, "overrides": list(job.overrides)}
+
+
+def check_reusable(job: Job) -> None:
+    """Refuses a run folder that holds another setting's run.
+
+    A job's folder may already hold a run (finished: ``results.json``; killed: a checkpoint). It
+    is reused only if its ``job.json`` records the same recipe, baseline and overrides as ``job``
+    (a ``gate.rate`` that the job takes from its ``rate_from`` group is not compared). A folder
+    without a record (runs made before it existed) is reused as it is.
+
+    Raises:
+        ValueError: naming the folder, the recorded and the asked-for settings, and what to do.
+    """
+    path = Path(job.run_dir) / JOB_RECORD
+    if not path.exists():
+        return
+    try:
+        recorded = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: cannot read the run's record ({err!r}); delete {job.run_dir} to run it again.") from None
+    asked = _record(job)
+    derived = job.rate_from is not None  # its gate.rate comes from another group's runs
+    strip = (lambda overrides: [o for o in overrides if not str(o).startswith("gate.rate=")]) if derived else list
+    if (recorded.get("recipe"), recorded.get("baseline")) != (asked["recipe"], asked["baseline"]) \
+            or strip(recorded.get("overrides", [])) != strip(asked["overrides"]):
+        old, new = strip(recorded.get("overrides", [])), strip(asked["overrides"])
+        raise ValueError(
+            f"{job.run_dir} holds a run of another setting, so it cannot be reused for {job.key}: it was made with "
+            f"recipe={recorded.get('recipe')!r}, baseline={recorded.get('baseline')!r}, overrides only there "
+            f"{[o for o in old if o not in new]}; this job asks for recipe={asked['recipe']!r}, "
+            f"baseline={asked['baseline']!r}, overrides only here {[o for o in new if o not in old]}. "
+            "Give each setting its own `out` folder, or delete the run folder to run it again.")
+
+
 def _evaluate_baseline(job: Job, conf: Path) -> dict[str, Any]:
     cfg = RecipeConfig.from_dict(compose("devdagger", [*job.overrides, "logger=none"], conf))
     protocol = cfg.protocol
@@ -116,15 +155,17 @@ def run_job(job: Job, conf: str | Path, *, threads: int = 1, keep_checkpoints: b
 
     run_dir = Path(job.run_dir)
     done = run_dir / "results.json"
+    check_reusable(job)
     if done.exists():
         return json.loads(done.read_text())
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / JOB_RECORD).write_text(json.dumps(_record(job), indent=2))
     torch.set_num_threads(max(1, int(threads)))
     warnings.filterwarnings("ignore")
     if job.baseline is not None:
         if job.baseline not in BASELINES:
             raise ValueError(f"Job.baseline={job.baseline!r}: choose from {BASELINES}.")
         results = _evaluate_baseline(job, Path(conf))
-        run_dir.mkdir(parents=True, exist_ok=True)
         done.write_text(json.dumps(results, indent=2))
     else:
         overrides = [*job.overrides, f"seed={job.seed}", "progress=false", "logger=none", f"threads={max(1, int(threads))}"]
@@ -186,7 +227,8 @@ def run_jobs(
     measured post-warm-up query rate>`` (at least 1e-3); if one of them failed, it fails too.
 
     Raises:
-        ValueError: for duplicate keys, ``workers < 1``, or a ``rate_from`` group with no jobs.
+        ValueError: for duplicate keys, ``workers < 1``, a ``rate_from`` group with no jobs, or a job whose
+            folder holds a run of another setting (:func:`check_reusable`), before anything runs.
     """
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     import multiprocessing
@@ -202,6 +244,8 @@ def run_jobs(
     for j in jobs:
         if j.rate_from is not None and j.rate_from not in groups:
             raise ValueError(f"Job {j.key} takes its rate from {j.rate_from!r}, which has no jobs in this table.")
+    for j in jobs:  # before anything runs: a folder holding another setting's run is an error, not a result
+        check_reusable(j)
 
     outcomes: dict[str, JobOutcome] = {}
     pending = sorted(jobs, key=lambda j: -j.cost)

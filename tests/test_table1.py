@@ -93,13 +93,39 @@ def test_run_jobs_reuses_results_passes_rates_and_survives_a_failing_job(tmp_pat
     assert expert["baseline"] == "expert" and expert["eval_seeds"] == dev["eval_seeds"]
     assert rand is not None and outcomes["rand/0"].job.overrides[-1].startswith("gate.rate=")
     assert not (tmp_path / "dev0" / "checkpoint").exists()  # removed once the run finished
-    again = run_jobs(jobs[:1] + jobs[3:], conf=CONF, workers=1, progress=False)
-    assert all(o.reused for o in again.values())
-    assert again["dev/0"].results == dev
+    again = run_jobs(jobs[:1] + jobs[2:], conf=CONF, workers=1, progress=False)
+    assert all(o.reused for o in again.values())  # the random run's recorded gate.rate is its group's, not compared
+    assert again["dev/0"].results == dev and again["rand/0"].results["commit"] == rand["commit"]
+    assert json.loads((tmp_path / "dev0" / "job.json").read_text())["overrides"] == list(TINY)
+    other = Job("dev/0", "dev", 0, str(tmp_path / "dev0"), "devdagger", (*TINY, "novice.initial_noise=0.5"))
+    with pytest.raises(ValueError, match=r"dev0 holds a run of another setting.*'novice.initial_noise=0.5'"):
+        run_jobs([other], conf=CONF, workers=1, progress=False)
+    assert (tmp_path / "dev0" / "results.json").exists()  # refused, nothing touched
     with pytest.raises(ValueError, match="duplicate"):
         run_jobs(jobs[:1] * 2, conf=CONF, workers=1, progress=False)
     with pytest.raises(ValueError, match="no jobs"):
         run_jobs(jobs[2:3], conf=CONF, workers=1, progress=False)
+
+
+def test_run_jobs_checks_a_record_before_reusing_and_resuming(tmp_path):
+    from jobs import run_job
+
+    finished = tmp_path / "finished"
+    finished.mkdir()
+    (finished / "results.json").write_text(json.dumps({"marker": 1}))
+    job = Job("a/0", "a", 0, str(finished), "devdagger", TINY)
+    assert run_jobs([job], conf=CONF, workers=1, progress=False)["a/0"].results == {"marker": 1}  # no record: as before
+    (finished / "job.json").write_text(json.dumps({"recipe": "bc", "baseline": None, "overrides": list(TINY)}))
+    with pytest.raises(ValueError, match="recipe='bc'.*recipe='devdagger'"):
+        run_jobs([job], conf=CONF, workers=1, progress=False)
+    killed = tmp_path / "killed"  # a half-done run (no results.json yet) is not resumed with other overrides either
+    killed.mkdir()
+    (killed / "job.json").write_text(json.dumps({"recipe": "devdagger", "baseline": None, "overrides": ["gate=random"]}))
+    with pytest.raises(ValueError, match=r"only there \['gate=random'\]"):
+        run_job(Job("k/0", "k", 0, str(killed), "devdagger", TINY), CONF)
+    (killed / "job.json").write_text("{not json")
+    with pytest.raises(ValueError, match="cannot read"):
+        run_job(Job("k/0", "k", 0, str(killed), "devdagger", TINY), CONF)
 
 
 # ---------------------------------------------------------------- table config
