@@ -16,7 +16,7 @@ initial_lengthscale: null
 fit_iterations: 50
 warm_fit_iterations: 20
 restart_collapsed: true      # an output stuck explaining everything as noise is re-fitted afresh (kept if its MLL is higher)
-constant_outputs: fit        # prior: an output whose labels are all equal keeps the prior's std (docs/gp-policy.md#fitting); opt-in until re-measured on every task
+constant_outputs: prior      # an output whose labels are all equal keeps the prior's std (docs/gp-policy.md#fitting); fit: the library's default
 fit_subset: 500              # hyperparameters on the exact MLL of 500 random points; predictions use all of them
 pixels:                      # a visual novice: the GP on the encoder's latents
   mean: constant
