@@ -23,7 +23,7 @@ quick: false               # true: 2 budgets, 1 seed, 120 steps, 2 evaluation ep
 figures: true
 verify: false              # true: re-run `verify_cells` cells of `reference` from scratch (under out/verify) and say which match
 verify_cells: 3
-reference: docs/label_efficiency/full/label_efficiency.json
+reference: docs/label_efficiency/default/label_efficiency.json   # the cells of the default novices (docs/label_efficiency/README.md)
 overrides: []             # hydra overrides of the recipe added to every run, e.g. [novice.outputscale_lower_bound=0.5]; not the fields each cell sets (utils.CONTROLLED)
 reuse: []                  # label_efficiency.csv files of earlier runs: their cells are taken as they are, not run again
 out: outputs/label_efficiency   # label_efficiency.{csv,md,json}, figures/<task>.png, runs/<task>/<arm>/b<K>/seed<s>/

@@ -104,7 +104,7 @@ def main(cfg: DictConfig) -> None:
 
 def verify(plain: dict) -> None:
     """Re-runs ``verify_cells`` committed cells of ``reference`` from scratch and says which give the same numbers."""
-    reference = Path(str(plain.get("reference", "docs/label_efficiency/full/label_efficiency.json")))
+    reference = Path(str(plain.get("reference", "docs/label_efficiency/default/label_efficiency.json")))
     out = Path(str(plain.get("out"))) / "verify"
     jobs, committed = verify_jobs(reference, int(plain.get("verify_cells", 3)), out)
     print(f"verify: re-running {len(jobs)} cell(s) of {reference} under {out}", flush=True)

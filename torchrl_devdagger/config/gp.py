@@ -76,6 +76,7 @@ class GPConfig(ConfigBase):
             outputscale, lengthscales and noise, the mean still fitted: its std is small near the labelled states
             and grows back to the prior's away from them). Mountain car's warm-up labels are all one action.
             Once such an output's labels vary, its next fit starts from the prior (in the new standardized units).
+            ``novice=gp_task`` (the recipes' tasks beyond cart-pole) sets ``prior``.
         fit_tolerance_grad: L-BFGS gradient tolerance.
         fit_tolerance_change: L-BFGS tolerance on loss and parameter changes.
         adam_iterations: steps of the Adam fallback.
