@@ -108,10 +108,9 @@ def check_reusable(job: Job) -> None:
         raise ValueError(f"{path}: cannot read the run's record ({err!r}); delete {job.run_dir} to run it again.") from None
     asked = _record(job)
     derived = job.rate_from is not None  # its gate.rate comes from another group's runs
-    strip = (lambda overrides: [o for o in overrides if not str(o).startswith("gate.rate=")]) if derived else list
-    if (recorded.get("recipe"), recorded.get("baseline")) != (asked["recipe"], asked["baseline"]) \
-            or strip(recorded.get("overrides", [])) != strip(asked["overrides"]):
-        old, new = strip(recorded.get("overrides", [])), strip(asked["overrides"])
+    old, new = ([str(o) for o in r.get("overrides", []) if not (derived and str(o).startswith("gate.rate="))]
+                for r in (recorded, asked))
+    if (recorded.get("recipe"), recorded.get("baseline"), old) != (asked["recipe"], asked["baseline"], new):
         raise ValueError(
             f"{job.run_dir} holds a run of another setting, so it cannot be reused for {job.key}: it was made with "
             f"recipe={recorded.get('recipe')!r}, baseline={recorded.get('baseline')!r}, overrides only there "
