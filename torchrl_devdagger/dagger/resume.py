@@ -1,6 +1,7 @@
-"""Exact resume of a collection env: :class:`EnvSnapshot` records where the env is, and puts it back there.
+"""Resume: :class:`RunCheckpoint` reads a run folder's last checkpoint, and :class:`EnvSnapshot` records where the
+collection env is and puts it back there.
 
-The transform goes last in a training env. It keeps a reference to the env's last output (what the
+:class:`EnvSnapshot` goes last in a training env. It keeps a reference to the env's last output (what the
 collector carries into the next step: the reset output, or the step's next state) and, in
 :meth:`~EnvSnapshot.state`, snapshots it with the runtime state of the gymnasium env underneath and
 of every transform. :meth:`~EnvSnapshot.arm` makes the env's next reset (the one a new TorchRL
@@ -14,15 +15,24 @@ checkpoints everything else, and resumes from the next episode start, not bit-ex
 """
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import Compose, EnvBase, TransformedEnv
 from torchrl.envs.transforms import Transform
 
-from torchrl_devdagger.dagger.checkpoint import can_snapshot, gym_env_state, set_gym_env_state
+from torchrl_devdagger.dagger.checkpoint import can_snapshot, gym_env_state, load_checkpoint, set_gym_env_state
 
-__all__ = ["EnvSnapshot", "can_snapshot", "find_transform"]
+__all__ = ["EnvSnapshot", "RunCheckpoint", "WORKERS_RESUME_ERROR", "can_snapshot", "find_transform"]
+
+WORKERS_RESUME_ERROR = (
+    "This checkpoint of a run on collector workers (collector.num_workers > 1 or collector.backend=ray) holds no "
+    "state of the workers' gates and experts (it was written by torchrl-devdagger before they were checkpointed): "
+    "a resume would restart every worker's gate (warming up again, replaying its random draws) instead of "
+    "continuing it. Rerun from scratch; the checkpoints of runs on workers now hold those states and resume."
+)
+
 
 
 def find_transform(env: Any, cls: type[Transform]) -> Transform | None:
@@ -118,3 +128,83 @@ class EnvSnapshot(Transform):
         """Makes the next reset restore ``state`` (from :meth:`state`); ``None``: the next reset is a plain one
         (a new episode; the trainer reports the resume as not bit-exact)."""
         self._armed = state
+
+
+class RunCheckpoint:
+    """The last checkpoint of a run folder, read before the run's collector is built.
+
+    Load it, give the env its runtime state (:meth:`restore_env`, before the collector's first reset),
+    build the collector for the remaining :attr:`frames`, and pass it to :class:`DAggerTrainer`
+    (``checkpoint=``), which restores the rest.
+
+    Every run resumes. A checkpoint that holds the env's runtime state (:attr:`exact`: a single
+    in-process GymEnv with an :class:`EnvSnapshot`) continues the killed episode bit-exactly; any
+    other (a custom env, a SerialEnv fleet, the envs of collector workers) resumes from the next
+    episode start, with every label of the checkpoint kept and none collected twice (the trainer's
+    :attr:`DAggerTrainer.resume_exact` is then ``False``). A run on workers resumes with as many
+    workers, each given back its gate and expert state (:func:`~torchrl_devdagger.dagger.load_worker_query_states`).
+
+    Raises:
+        ValueError: for a checkpoint of a run on workers written before worker states were checkpointed
+            (see ``WORKERS_RESUME_ERROR``).
+        CheckpointError: when no checkpoint can be read.
+    """
+
+    def __init__(self, run_dir: str | Path):
+        self.state, self.path = load_checkpoint(run_dir)
+        if self.on_workers and not self.state.get("workers"):
+            raise ValueError(WORKERS_RESUME_ERROR)
+
+    @property
+    def on_workers(self) -> bool:
+        """Whether the run collected on workers (its envs, gates and experts in other processes)."""
+        return not self.state.get("in_process", True) or int(self.state.get("num_workers", 1)) != 1
+
+    @property
+    def num_workers(self) -> int:
+        """The run's collector workers (1 in-process)."""
+        return len(self.state["workers"]) if self.on_workers else 1
+
+    @property
+    def frames(self) -> int:
+        """Env steps the run had collected."""
+        return int(self.state["result"]["frames"])
+
+    @property
+    def num_envs(self) -> int:
+        """Envs the run collected from."""
+        return int(self.state.get("num_envs", 1))
+
+    @property
+    def exact(self) -> bool:
+        """Whether this checkpoint holds the env's runtime state, so that a resume continues the killed episode
+        bit-exactly (with :meth:`restore_env` called before the collector is built)."""
+        return self.state.get("env") is not None
+
+    @property
+    def resume_exact(self) -> bool:
+        """Whether the run up to this checkpoint was bit-exact: never resumed, or only resumed exactly."""
+        return bool(self.state.get("resume_exact", True))
+
+    def restore_env(self, env) -> bool:
+        """Arms the env's :class:`EnvSnapshot` so that its next reset continues the run's episode.
+
+        Returns whether it did: ``False`` for a checkpoint without the env's state (:attr:`exact` is
+        ``False``: the collector's first reset starts a new episode), for which the env needs no
+        :class:`EnvSnapshot`.
+
+        Raises:
+            ValueError: for an exact checkpoint and an env without an :class:`EnvSnapshot`.
+        """
+        snapshot = find_transform(env, EnvSnapshot) if isinstance(env, EnvBase) else None  # env factories: workers
+        if not self.exact:
+            if snapshot is not None:
+                snapshot.arm(None)
+            return False
+        if snapshot is None:
+            raise ValueError(
+                "RunCheckpoint.restore_env: the checkpoint holds the env's runtime state but the env has no "
+                "EnvSnapshot transform: append EnvSnapshot() last, as the run that wrote the checkpoint did."
+            )
+        snapshot.arm(self.state.get("env"))
+        return True

@@ -19,11 +19,10 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.collectors import BaseCollector, Collector
-from torchrl.envs import EnvBase
 
 from torchrl_devdagger._validation import check_int
 from torchrl_devdagger.dagger.checkpoint import _snapshot_refusal as snapshot_refusal
-from torchrl_devdagger.dagger.checkpoint import load_checkpoint, save_checkpoint
+from torchrl_devdagger.dagger.checkpoint import save_checkpoint
 from torchrl_devdagger.dagger.collectors import load_worker_query_states, sync_policy, worker_query_states
 from torchrl_devdagger.dagger.dataset import LabelledReplayBuffer
 from torchrl_devdagger.dagger.learners import NoviceLearner
@@ -35,7 +34,7 @@ from torchrl_devdagger.dagger.requirements import (
     has_step_count,
     missing_step_count_message,
 )
-from torchrl_devdagger.dagger.resume import EnvSnapshot, find_transform
+from torchrl_devdagger.dagger.resume import WORKERS_RESUME_ERROR, EnvSnapshot, RunCheckpoint, find_transform
 from torchrl_devdagger.dagger.stats import TrainResult, time_ordered
 from torchrl_devdagger.experts.reliable import ExpertUnavailableError
 
@@ -43,13 +42,6 @@ __all__ = ["DAggerTrainer", "RunCheckpoint", "TrainResult", "WORKERS_RESUME_ERRO
            "NOT_EXACT_RESUME_WARNING"]
 
 _FORMAT = "torchrl-devdagger-checkpoint"
-
-WORKERS_RESUME_ERROR = (
-    "This checkpoint of a run on collector workers (collector.num_workers > 1 or collector.backend=ray) holds no "
-    "state of the workers' gates and experts (it was written by torchrl-devdagger before they were checkpointed): "
-    "a resume would restart every worker's gate (warming up again, replaying its random draws) instead of "
-    "continuing it. Rerun from scratch; the checkpoints of runs on workers now hold those states and resume."
-)
 
 # No longer raised by the library: runs over several envs (a SerialEnv fleet) resume from the next episode
 # start (DAggerTrainer.resume_exact is then False). Kept for the callers that import it.
@@ -65,86 +57,6 @@ NOT_EXACT_RESUME_WARNING = (
     "(none is collected twice), the novice, dataset, gate, expert, RNG and counters are restored, and the "
     "interrupted episode is not continued (DAggerTrainer.resume_exact is False)."
 )
-
-
-class RunCheckpoint:
-    """The last checkpoint of a run folder, read before the run's collector is built.
-
-    Load it, give the env its runtime state (:meth:`restore_env`, before the collector's first reset),
-    build the collector for the remaining :attr:`frames`, and pass it to :class:`DAggerTrainer`
-    (``checkpoint=``), which restores the rest.
-
-    Every run resumes. A checkpoint that holds the env's runtime state (:attr:`exact`: a single
-    in-process GymEnv with an :class:`EnvSnapshot`) continues the killed episode bit-exactly; any
-    other (a custom env, a SerialEnv fleet, the envs of collector workers) resumes from the next
-    episode start, with every label of the checkpoint kept and none collected twice (the trainer's
-    :attr:`DAggerTrainer.resume_exact` is then ``False``). A run on workers resumes with as many
-    workers, each given back its gate and expert state (:func:`~torchrl_devdagger.dagger.load_worker_query_states`).
-
-    Raises:
-        ValueError: for a checkpoint of a run on workers written before worker states were checkpointed
-            (see ``WORKERS_RESUME_ERROR``).
-        CheckpointError: when no checkpoint can be read.
-    """
-
-    def __init__(self, run_dir: str | Path):
-        self.state, self.path = load_checkpoint(run_dir)
-        if self.on_workers and not self.state.get("workers"):
-            raise ValueError(WORKERS_RESUME_ERROR)
-
-    @property
-    def on_workers(self) -> bool:
-        """Whether the run collected on workers (its envs, gates and experts in other processes)."""
-        return not self.state.get("in_process", True) or int(self.state.get("num_workers", 1)) != 1
-
-    @property
-    def num_workers(self) -> int:
-        """The run's collector workers (1 in-process)."""
-        return len(self.state["workers"]) if self.on_workers else 1
-
-    @property
-    def frames(self) -> int:
-        """Env steps the run had collected."""
-        return int(self.state["result"]["frames"])
-
-    @property
-    def num_envs(self) -> int:
-        """Envs the run collected from."""
-        return int(self.state.get("num_envs", 1))
-
-    @property
-    def exact(self) -> bool:
-        """Whether this checkpoint holds the env's runtime state, so that a resume continues the killed episode
-        bit-exactly (with :meth:`restore_env` called before the collector is built)."""
-        return self.state.get("env") is not None
-
-    @property
-    def resume_exact(self) -> bool:
-        """Whether the run up to this checkpoint was bit-exact: never resumed, or only resumed exactly."""
-        return bool(self.state.get("resume_exact", True))
-
-    def restore_env(self, env) -> bool:
-        """Arms the env's :class:`EnvSnapshot` so that its next reset continues the run's episode.
-
-        Returns whether it did: ``False`` for a checkpoint without the env's state (:attr:`exact` is
-        ``False``: the collector's first reset starts a new episode), for which the env needs no
-        :class:`EnvSnapshot`.
-
-        Raises:
-            ValueError: for an exact checkpoint and an env without an :class:`EnvSnapshot`.
-        """
-        snapshot = find_transform(env, EnvSnapshot) if isinstance(env, EnvBase) else None  # env factories: workers
-        if not self.exact:
-            if snapshot is not None:
-                snapshot.arm(None)
-            return False
-        if snapshot is None:
-            raise ValueError(
-                "RunCheckpoint.restore_env: the checkpoint holds the env's runtime state but the env has no "
-                "EnvSnapshot transform: append EnvSnapshot() last, as the run that wrote the checkpoint did."
-            )
-        snapshot.arm(self.state.get("env"))
-        return True
 
 
 class DAggerTrainer:
