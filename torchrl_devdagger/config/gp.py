@@ -50,6 +50,12 @@ class GPConfig(ConfigBase):
             The pairing with ``action_dim`` is checked when the novice is built (:func:`check_action_mapping`).
         mean: GP prior mean, ``constant`` or ``linear``.
         mean_bias: with ``mean=linear``, whether the mean has a learned offset (``false``: through the origin).
+        mean_weight_prior_std: with ``mean=linear``: ``null`` (the fitted weights are taken as exact, as GPyTorch's
+            ``LinearMean`` does) or the prior std (> 0, standardized units) of each weight, around its fitted value.
+            The weights' posterior variance under that prior and the labels is then added to the latent variance
+            (Rasmussen and Williams 2006, section 2.7, explicit basis functions): the std stays up along the input
+            directions the labels have not pinned down, where otherwise a linear mean that explains every label
+            leaves a std of ~0 everywhere. The mean is unchanged. Exact GPs only (not with ``max_exact_points``).
         capacity: the most training points (the buffers are allocated in full).
         input_normalization: ``data`` (features standardized at fit time) or ``none`` (features as they are).
         target_scale: ``null`` (targets standardized at fit time) or a fixed target unit > 0.
@@ -103,6 +109,7 @@ class GPConfig(ConfigBase):
     action_mapping: str = "identity"
     mean: str = "constant"
     mean_bias: bool = True
+    mean_weight_prior_std: Optional[float] = None
     capacity: int = 5000
     input_normalization: str = "data"
     target_scale: Optional[float] = None
@@ -139,6 +146,14 @@ class GPConfig(ConfigBase):
         self.action_mapping = check_choice(name("action_mapping"), self.action_mapping, ACTION_MAPPINGS)
         self.mean = check_choice(name("mean"), self.mean, GP_MEANS)
         self.mean_bias = check_bool(name("mean_bias"), self.mean_bias)
+        if self.mean_weight_prior_std is not None:
+            self.mean_weight_prior_std = check_positive(name("mean_weight_prior_std"), self.mean_weight_prior_std)
+            if self.mean != "linear":
+                raise ValueError(
+                    f"{name('mean_weight_prior_std')}={self.mean_weight_prior_std!r} is not allowed with "
+                    f"{name('mean')}={self.mean!r}: it is the prior std of a linear mean's weights. Set mean='linear', "
+                    "or mean_weight_prior_std=null."
+                )
         self.capacity = check_int(name("capacity"), self.capacity, minimum=1)
         self.input_normalization = check_choice(name("input_normalization"), self.input_normalization, INPUT_NORMALIZATIONS)
         if self.target_scale is not None:
@@ -197,6 +212,13 @@ class GPConfig(ConfigBase):
         if self.max_exact_points is not None:
             self.max_exact_points = check_int(name("max_exact_points"), self.max_exact_points, minimum=1)
         self.inducing_points = check_int(name("inducing_points"), self.inducing_points, minimum=1)
+        if self.mean_weight_prior_std is not None and self.max_exact_points is not None:
+            raise ValueError(
+                f"{name('mean_weight_prior_std')}={self.mean_weight_prior_std!r} is not allowed with "
+                f"{name('max_exact_points')}={self.max_exact_points!r}: the weights' variance is computed by the exact "
+                "GP only, and above max_exact_points the novice is a sparse GP. Set max_exact_points=null, or "
+                "mean_weight_prior_std=null."
+            )
         if self.max_exact_points is not None and self.inducing_points > self.max_exact_points:
             raise ValueError(
                 f"{name('inducing_points')}={self.inducing_points} is not allowed with {name('max_exact_points')}="

@@ -139,6 +139,8 @@ class PredictionCache:
         predictor_cls, extra = (SparseGPPredictor, (policy.inducing_inputs,)) if sparse else (ExactGPPredictor, ())
         statistics = dict(input_mean=policy.input_mean, input_std=policy.input_std,
                           target_mean=policy.target_mean, target_std=policy.target_std)
+        if not sparse and policy.options.mean_weight_prior_std is not None:
+            statistics.update(weight_prior_std=policy.options.mean_weight_prior_std, basis_bias=policy.options.mean_bias)
         last_error = None
         for jitter in policy.options.jitter_levels:
             try:

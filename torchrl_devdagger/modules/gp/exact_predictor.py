@@ -8,7 +8,11 @@ hyperparameters and the training set once, and answers queries with
 
 * the mean ``m(x) + k(x)^T alpha`` with ``alpha = (K + s2 I)^{-1} (y - m(X))``, ``O(n d)``;
 * the exact latent variance ``k(x, x) - ||L^{-1} k(x)||^2`` with ``L`` the Cholesky
-  factor of ``K + s2 I`` (one triangular solve, ``O(n^2)``, reading half of ``L``).
+  factor of ``K + s2 I`` (one triangular solve, ``O(n^2)``, reading half of ``L``);
+* optionally (``weight_prior_std``), the variance of a linear mean's weights: with a Gaussian prior
+  on the weights around their fitted values, integrating them out adds ``R^T C R`` to the latent
+  variance, ``R = h(x) - G^T L^{-1} k(x)``, ``G = L^{-1} H^T``, ``C = (B^{-1} + G^T G)^{-1}``
+  (Rasmussen and Williams 2006, section 2.7: explicit basis functions), ``O(n p)`` more per query.
 
 Input standardization, lengthscales, target standardization and the outputscale are
 folded into the cached tensors so that a query is a handful of fused kernels.
@@ -50,6 +54,12 @@ class ExactGPPredictor(PredictorBase):
         constant (Tensor, optional): ``[m]`` constant mean (standardized units).
         weights (Tensor, optional): ``[m, d]`` linear-mean weights (standardized units).
         bias (Tensor, optional): ``[m]`` linear-mean bias (standardized units).
+        weight_prior_std (float, optional): with a linear mean (``weights``), the prior std of each weight
+            (and of the bias if ``basis_bias``) in standardized units, around the fitted value. The weights'
+            posterior variance under that prior and the data is then added to the latent variance, so the std
+            stays up along the input directions the labels do not pin down (a linear mean that explains every
+            label otherwise leaves a std of ~0 everywhere). ``None``: the fitted weights are taken as exact.
+        basis_bias (bool): with ``weight_prior_std``, whether the bias is a basis function too (``mean_bias``).
         jitter (float, optional): initial jitter for :func:`psd_safe_cholesky` if the plain
             Cholesky factorization fails (it is not added otherwise, as in GPyTorch).
         chunk_size (int): number of test points processed at once (bounds memory to
@@ -84,6 +94,8 @@ class ExactGPPredictor(PredictorBase):
         constant: torch.Tensor | None = None,
         weights: torch.Tensor | None = None,
         bias: torch.Tensor | None = None,
+        weight_prior_std: float | None = None,
+        basis_bias: bool = False,
         jitter: float | None = None,
         chunk_size: int = 2048,
     ) -> None:
@@ -98,6 +110,7 @@ class ExactGPPredictor(PredictorBase):
             lengthscale=lengthscale, outputscale=outputscale, noise=noise, constant=constant, weights=weights, bias=bias,
         )
         outputscale, noise, target_std = self.outputscale, self.noise, self._stats[3]
+        self._set_weight_prior(weight_prior_std, basis_bias)
 
         if n == 0:
             self.A = None
@@ -146,11 +159,46 @@ class ExactGPPredictor(PredictorBase):
     # view of a larger buffer before a triangular solve) and give the unpadded result; appends write
     # rows in place and reallocate only when the padding is used up.
 
+    def _set_weight_prior(self, weight_prior_std: float | None, basis_bias: bool) -> None:
+        """The prior precision ``B^{-1}`` ``[m, p]`` (diagonal, output units) of the linear mean's basis ``h(f)``."""
+        self.weight_cov = self.weight_GT = None
+        self.basis_bias = bool(basis_bias)
+        self.weight_prior_precision = None
+        if weight_prior_std is None or self.mean_weight is None:
+            return
+        _, input_std, _, target_std = self._stats
+        b = float(weight_prior_std)
+        w_std = b * target_std.unsqueeze(-1) / input_std.unsqueeze(0)  # [m, d]: raw-feature weights, output units
+        if self.basis_bias:
+            w_std = torch.cat((w_std, (b * target_std).unsqueeze(-1)), -1)  # [m, d + 1]
+        self.weight_prior_precision = w_std.square().reciprocal()
+        # without data C = B: the prior variance of the mean function at f is h(f)^T B h(f)
+        self.weight_cov = torch.diag_embed(w_std.square())  # [m, p, p]
+
+    def _basis(self, f: torch.Tensor) -> torch.Tensor:
+        """The linear mean's basis ``h(f)`` ``[N, p]``: the raw features, and a 1 if ``basis_bias``."""
+        f = f.to(torch.float64)
+        return torch.cat((f, f.new_ones(f.shape[0], 1)), -1) if self.basis_bias else f
+
+    def _weight_variance(self, f: torch.Tensor, v: torch.Tensor | None) -> torch.Tensor:
+        """``R^T C R`` ``[m, N]`` at features ``f`` ``[N, d]``, ``v = L_scaled^{-1} u`` ``[m, cap, N]`` (None: no data)."""
+        h = self._basis(f).T  # [p, N]
+        R = h.expand(self.m, *h.shape) if v is None else h - torch.bmm(self.weight_GT, v)  # [m, p, N]
+        return torch.linalg.vecdot(R, torch.bmm(self.weight_cov, R), dim=1)
+
     def _set_weights(self) -> None:
         """Caches ``alpha = L^{-T} z / c`` (output units) and the single-output views."""
         m = self.m
         alpha = torch.linalg.solve_triangular(self.L.mT, self.z.unsqueeze(-1), upper=True)  # [m, cap, 1]
         self.alpha = (alpha.squeeze(-1) / self.scale_out.unsqueeze(-1)).unsqueeze(1).contiguous()  # [m, 1, cap]
+        if self.weight_prior_precision is not None:
+            # G = L_out^{-1} H^T in output units: L_out = ysd L = c L_scaled / s, so G = L_scaled^{-1} H^T / (ysd^2 s)
+            H = self._basis(self.F) * (self.kernel_mask == 0)  # [cap, p], 0 on the padding rows
+            scale = (self.scale_out * self._stats[3]).view(m, 1, 1)  # ysd^2 s
+            G = torch.linalg.solve_triangular(self.L, H.expand(m, *H.shape), upper=False) / scale  # [m, cap, p]
+            precision = torch.diag_embed(self.weight_prior_precision) + G.mT @ G  # [m, p, p]
+            self.weight_cov = torch.cholesky_inverse(torch.linalg.cholesky(precision))
+            self.weight_GT = G.mT.contiguous()  # [m, p, cap]
         if m == 1:
             self.L2 = self.L[0]
             self._alpha_row = self.alpha[0]  # [1, cap]
@@ -255,6 +303,8 @@ class ExactGPPredictor(PredictorBase):
         if self.A is None:
             mean = self.mean_bias3.expand(m, 1, N).transpose(0, 1)
             var2 = self.prior_var2.expand(2, m, N)
+            if self.weight_GT is None and self.weight_cov is not None:
+                var2 = var2 + self._weight_variance(f, None)
         elif m == 1:
             return self._single_output(f).unsqueeze(1)
         else:
@@ -262,6 +312,8 @@ class ExactGPPredictor(PredictorBase):
             mean = torch.baddbmm(self.mean_bias3, self.alpha, u).transpose(0, 1)  # [1, m, N]
             v = torch.linalg.solve_triangular(self.L, u, upper=False)  # [m, cap, N]
             var2 = torch.sub(self.prior_var2, torch.linalg.vecdot(v, v, dim=1))  # [2, m, N]
+            if self.weight_GT is not None:
+                var2 = var2 + self._weight_variance(f, v)
         if self.mean_weight is not None:
             mean = mean + (f.to(torch.float64) @ self.mean_weight).T.unsqueeze(0)
         std2 = var2.clamp_min(self.min_var2).sqrt_()
@@ -283,6 +335,8 @@ class ExactGPPredictor(PredictorBase):
             u = self._kernel(f)[0]  # [cap, N]
             v = torch.linalg.solve_triangular(self.L2, u, upper=False)
             q = torch.linalg.vecdot(v, v, dim=0)  # [N]
+        if self.weight_GT is not None:
+            q = q - self._weight_variance(f, v.unsqueeze(0))[0]
         mean = torch.addmm(self.mean_bias, self._alpha_row, u)  # [1, N]
         if self.mean_weight is not None:
             mean = mean + (f.to(torch.float64) @ self.mean_weight).T
