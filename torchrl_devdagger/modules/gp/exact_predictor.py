@@ -161,7 +161,7 @@ class ExactGPPredictor(PredictorBase):
 
     def _set_weight_prior(self, weight_prior_std: float | None, basis_bias: bool) -> None:
         """The prior precision ``B^{-1}`` ``[m, p]`` (diagonal, output units) of the linear mean's basis ``h(f)``."""
-        self.weight_cov = self.weight_GT = None
+        self.weight_cov = self.weight_GT = self._weight_G = None
         self.basis_bias = bool(basis_bias)
         self.weight_prior_precision = None
         if weight_prior_std is None or self.mean_weight is None:
@@ -177,7 +177,8 @@ class ExactGPPredictor(PredictorBase):
 
     def _basis(self, f: torch.Tensor) -> torch.Tensor:
         """The linear mean's basis ``h(f)`` ``[N, p]``: the raw features, and a 1 if ``basis_bias``."""
-        f = f.to(torch.float64)
+        if f.dtype != torch.float64:
+            f = f.to(torch.float64)
         return torch.cat((f, f.new_ones(f.shape[0], 1)), -1) if self.basis_bias else f
 
     def _weight_variance(self, f: torch.Tensor, v: torch.Tensor | None) -> torch.Tensor:
@@ -192,19 +193,25 @@ class ExactGPPredictor(PredictorBase):
         alpha = torch.linalg.solve_triangular(self.L.mT, self.z.unsqueeze(-1), upper=True)  # [m, cap, 1]
         self.alpha = (alpha.squeeze(-1) / self.scale_out.unsqueeze(-1)).unsqueeze(1).contiguous()  # [m, 1, cap]
         if self.weight_prior_precision is not None:
-            # G = L_out^{-1} H^T in output units: L_out = ysd L = c L_scaled / s, so G = L_scaled^{-1} H^T / (ysd^2 s)
-            H = self._basis(self.F) * (self.kernel_mask == 0)  # [cap, p], 0 on the padding rows
-            scale = (self.scale_out * self._stats[3]).view(m, 1, 1)  # ysd^2 s
-            G = torch.linalg.solve_triangular(self.L, H.expand(m, *H.shape), upper=False) / scale  # [m, cap, p]
+            if self._weight_G is None:  # append() extends it by rows
+                H = self._basis(self.F) * (self.kernel_mask == 0)  # [cap, p], 0 on the padding rows
+                self._weight_G = torch.linalg.solve_triangular(self.L, self._scaled_basis(H), upper=False)
+            G = self._weight_G  # [m, cap, p]
             precision = torch.diag_embed(self.weight_prior_precision) + G.mT @ G  # [m, p, p]
             self.weight_cov = torch.cholesky_inverse(torch.linalg.cholesky(precision))
-            self.weight_GT = G.mT.contiguous()  # [m, p, cap]
+            self.weight_GT = G.mT  # [m, p, cap]
+            self._weight_GT1, self._weight_cov1 = self.weight_GT[0], self.weight_cov[0]  # single-output views
         if m == 1:
             self.L2 = self.L[0]
             self._alpha_row = self.alpha[0]  # [1, cap]
             self._prior_var2_1, self._min_var2_1 = self.prior_var2.view(2, 1), self.min_var2.view(2, 1)
         else:
             self.L2 = None
+
+    def _scaled_basis(self, H: torch.Tensor) -> torch.Tensor:
+        """``H / (ysd^2 s)`` ``[m, k, p]``: then ``G = L_scaled^{-1} (H / (ysd^2 s)) = L_out^{-1} H^T`` in output units
+        (``L_out = ysd L = c L_scaled / s``, ``c = ysd s``)."""
+        return H.expand(self.m, *H.shape) / (self.scale_out * self._stats[3]).view(self.m, 1, 1)
 
     def _grow(self, size: int) -> None:
         """Reallocates the per-point caches with room for ``size`` points and some spare rows."""
@@ -236,6 +243,8 @@ class ExactGPPredictor(PredictorBase):
         self.F = padded(self.F, 0, 0.0)
         self.kernel_mask = padded(self.kernel_mask, 0, -math.inf)
         self.z = padded(self.z, 1, 0.0)
+        if self._weight_G is not None:
+            self._weight_G = padded(self._weight_G, 1, 0.0)
         self.capacity = cap
 
     def factor(self) -> torch.Tensor:
@@ -282,6 +291,10 @@ class ExactGPPredictor(PredictorBase):
         self.F[new] = F
         self.kernel_mask[new] = 0.0
         self.z[:, new] = z2.squeeze(-1)
+        if self.weight_prior_precision is not None:  # the new rows of G = L^{-1} H^T, as for z
+            H2 = self._scaled_basis(self._basis(F))
+            self._weight_G[:, new] = torch.linalg.solve_triangular(
+                L22, H2.baddbmm(L21[..., :n], self._weight_G[:, :n], alpha=-1.0), upper=False)
         self.n = n + k
         self._set_weights()
         return True
@@ -335,8 +348,9 @@ class ExactGPPredictor(PredictorBase):
             u = self._kernel(f)[0]  # [cap, N]
             v = torch.linalg.solve_triangular(self.L2, u, upper=False)
             q = torch.linalg.vecdot(v, v, dim=0)  # [N]
-        if self.weight_GT is not None:
-            q = q - self._weight_variance(f, v.unsqueeze(0))[0]
+        if self.weight_GT is not None:  # R = h - G^T v, [p, N]; q -= R^T C R
+            R = torch.addmm(self._basis(f).T, self._weight_GT1, v, alpha=-1.0)
+            q = q - torch.linalg.vecdot(R, torch.mm(self._weight_cov1, R), dim=0)
         mean = torch.addmm(self.mean_bias, self._alpha_row, u)  # [1, N]
         if self.mean_weight is not None:
             mean = mean + (f.to(torch.float64) @ self.mean_weight).T
