@@ -92,6 +92,32 @@ def test_extra_overrides_reach_every_run_after_the_arms_own(tmp_path):
     assert all(tuple(a.overrides[:-2]) == tuple(b.overrides) for a, b in zip(jobs, plain))
 
 
+def test_reused_rows_must_record_the_same_overrides(tmp_path):
+    """A csv row records the benchmark overrides it ran with; reuse refuses one run with others, takes the rest."""
+    jobs = le.make_jobs(le.check_config({**BASE, "arms": ["uncertainty", "random"], "out": str(tmp_path)}))
+    job = next(j for j in jobs if j.key == "cartpole/random/b2/seed0")
+    results = {"metric": "balanced_duration", "expert_labels": 2, "normalized_score": 0.5,
+               "novice": {"mean_balanced_duration": 60.0}, "commit": "abc"}
+    extra = ["+novice.mean_weight_prior_std=1.0"]
+    le.write_csv([le.run_row(job, results, extra)], tmp_path / "with.csv")
+    le.write_csv([le.run_row(job, results)], tmp_path / "without.csv")
+    taken = le.reused_rows([tmp_path / "with.csv"], jobs, extra)
+    assert list(taken) == [job.key] and taken[job.key]["normalized_score"] == 0.5
+    assert le.unrecorded_overrides(taken) == 0
+    with pytest.raises(ValueError, match=r"cartpole/random/b2/seed0.*mean_weight_prior_std.*overrides=\[\]"):
+        le.reused_rows([tmp_path / "with.csv"], jobs, [])
+    with pytest.raises(ValueError, match="without.csv"):
+        le.reused_rows([tmp_path / "without.csv"], jobs, extra)
+    # a csv written before the column: taken as it is, and counted for the warning
+    rows = list(csv.DictReader(open(tmp_path / "without.csv")))
+    with open(tmp_path / "old.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=[c for c in rows[0] if c != "overrides"])
+        writer.writeheader()
+        writer.writerow({k: v for k, v in rows[0].items() if k != "overrides"})
+    old = le.reused_rows([tmp_path / "old.csv"], jobs, extra)
+    assert list(old) == [job.key] and le.unrecorded_overrides(old) == 1
+
+
 def test_bad_benchmark_options_are_refused_naming_the_field(tmp_path):
     for change, field in (({"arms": ["uncertainty", "oracle"]}, "arms"), ({"arms": ["uncertainty"]}, "random arm"),
                           ({"tasks": ["atari"]}, "tasks"), ({"budgets": {"cartpole": [0, 4]}}, "budgets.cartpole"),

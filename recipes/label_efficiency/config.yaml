@@ -25,7 +25,7 @@ verify: false              # true: re-run `verify_cells` cells of `reference` fr
 verify_cells: 3
 reference: docs/label_efficiency/default/label_efficiency.json   # the cells of the default novices (docs/label_efficiency/README.md)
 overrides: []             # hydra overrides of the recipe added to every run, e.g. [novice.outputscale_lower_bound=0.5]; not the fields each cell sets (utils.CONTROLLED)
-reuse: []                  # label_efficiency.csv files of earlier runs: their cells are taken as they are, not run again
+reuse: []                  # label_efficiency.csv files of earlier runs: their cells are taken as they are, not run again (a row run with other `overrides` is refused)
 out: outputs/label_efficiency   # label_efficiency.{csv,md,json}, figures/<task>.png, runs/<task>/<arm>/b<K>/seed<s>/
 
 hydra:

@@ -37,6 +37,7 @@ from utils import (  # noqa: E402
     make_figures,
     make_jobs,
     reused_rows,
+    unrecorded_overrides,
     run_minutes,
     run_row,
     summarize,
@@ -66,7 +67,11 @@ def main(cfg: DictConfig) -> None:
 
     # one job per (task, arm, budget, seed)
     jobs = make_jobs(bench)
-    taken = reused_rows(bench["reuse"], jobs)  # cells of earlier benchmarks' csv files, not run again
+    taken = reused_rows(bench["reuse"], jobs, bench["overrides"])  # cells of earlier benchmarks' csv files, not run again
+    if bench["overrides"] and unrecorded_overrides(taken):
+        print(f"warning: {unrecorded_overrides(taken)} reused rows do not record the overrides they were run with; "
+              f"they are taken as they are, not with overrides={bench['overrides']!r}. Reuse only cells those "
+              "overrides do not change.", flush=True)
     jobs = [j for j in jobs if j.key not in taken]
     for task, own in bench["arms_by_task"].items():
         if task in bench["tasks"]:
@@ -83,7 +88,7 @@ def main(cfg: DictConfig) -> None:
         print(f"FAILED {o.job.key}:\n{o.error}", file=sys.stderr)
 
     # the per-run table, the summaries and the figures
-    rows = [*taken.values(), *(run_row(o.job, o.results) for o in outcomes.values() if o.results is not None)]
+    rows = [*taken.values(), *(run_row(o.job, o.results, bench["overrides"]) for o in outcomes.values() if o.results is not None)]
     write_csv(rows, out / "label_efficiency.csv")
     summary = summarize(rows, bench)
     parts = run_minutes(rows)  # each task's summed run time

@@ -200,7 +200,8 @@ def make_jobs(cfg: Mapping[str, Any]) -> list[Job]:
 
 
 # ---------------------------------------------------------------- per-run rows
-def run_row(job: Job, results: Mapping[str, Any]) -> dict[str, Any]:
+def run_row(job: Job, results: Mapping[str, Any], overrides: Sequence[str] = ()) -> dict[str, Any]:
+    """The csv row of one run; ``overrides`` (the benchmark's, added to every run) are recorded as a JSON list."""
     task, arm, budget, _ = job.key.split("/")
     metric = results.get("metric", "return")
     novice = results["novice"]
@@ -212,12 +213,13 @@ def run_row(job: Job, results: Mapping[str, Any]) -> dict[str, Any]:
         "success_rate": novice.get("success_rate"), "commit": results.get("commit"),
         "wall_seconds": results.get("train", {}).get("wall_seconds"), "run_seconds": results.get("run_seconds"),
         **{key: (results.get("calibration") or {}).get(key) for key in CAPTURES},
+        "overrides": json.dumps(list(overrides)),
     }
 
 
 def write_csv(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
     columns = ["task", "arm", "budget", "seed", "expert_labels", "metric", "value", "normalized_score", "success_rate",
-               *CAPTURES, "commit", "wall_seconds", "run_seconds"]
+               *CAPTURES, "commit", "wall_seconds", "run_seconds", "overrides"]
     with open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=columns)
         writer.writeheader()
@@ -244,9 +246,14 @@ def read_rows(path: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def reused_rows(paths: Sequence[str | Path], jobs: Sequence[Job]) -> dict[str, dict[str, Any]]:
+def reused_rows(paths: Sequence[str | Path], jobs: Sequence[Job], overrides: Sequence[str] = ()) -> dict[str, dict[str, Any]]:
     """The rows of the csv files ``paths`` that are cells of ``jobs``, by job key (the first file holding a cell
-    wins): the benchmark takes them as they are instead of running those jobs."""
+    wins): the benchmark takes them as they are instead of running those jobs.
+
+    A row that records other benchmark ``overrides`` than these is refused, naming the file, the cell and both
+    lists. Rows written before the csv recorded them (no ``overrides`` column) are taken as they are:
+    :func:`unrecorded_overrides` counts them, for a warning.
+    """
     keys = {j.key for j in jobs}
     found: dict[str, dict[str, Any]] = {}
     for path in paths:
@@ -254,9 +261,23 @@ def reused_rows(paths: Sequence[str | Path], jobs: Sequence[Job]) -> dict[str, d
             raise ValueError(f"reuse: {str(path)!r} is not a file; give label_efficiency.csv files of earlier runs.")
         for row in read_rows(Path(path)):
             key = f"{row['task']}/{row['arm']}/b{row['budget']}/seed{row['seed']}"
-            if key in keys:
-                found.setdefault(key, row)
+            if key not in keys or key in found:
+                continue
+            recorded = row.get("overrides")
+            if recorded not in (None, "") and json.loads(recorded) != list(overrides):
+                raise ValueError(
+                    f"reuse: {path} holds the cell {key} run with overrides={json.loads(recorded)!r}, and this benchmark "
+                    f"runs overrides={list(overrides)!r}: its score may not be this setting's. Remove that file from "
+                    "`reuse`, or give a csv of only the cells the overrides do not change (e.g. the random arm's "
+                    "rows, when the overrides change only the std the gates read)."
+                )
+            found[key] = row
     return found
+
+
+def unrecorded_overrides(rows: Mapping[str, Mapping[str, Any]]) -> int:
+    """How many reused rows do not record the benchmark overrides they were run with (csv files before 2026-12-24)."""
+    return sum(row.get("overrides") in (None, "") for row in rows.values())
 
 
 # ---------------------------------------------------------------- summaries
