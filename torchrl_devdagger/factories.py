@@ -29,6 +29,7 @@ from torchrl_devdagger.config import (
     gate_config,
     novice_config,
 )
+from torchrl_devdagger.config.gate import HELDOUT_STD_KEYS
 from torchrl_devdagger.config.novice import FEATURES
 from torchrl_devdagger.config.task import TaskConfig
 from torchrl_devdagger.config.recipe import ENSEMBLE_PIXELS_ERROR, check_encoder_frames, check_gp_buffers
@@ -206,6 +207,7 @@ def make_learner(
     interface: TaskInterface | None = None,
     device=None,
     seed: int = 0,
+    gate: GateConfig | Mapping | None = None,
 ) -> NoviceLearner:
     """The novice of the ``novice`` group (``kind``: gp, mlp or ensemble) for the task ``task`` (default cart-pole).
 
@@ -215,9 +217,11 @@ def make_learner(
     where ``novice.mirror`` says (``null``: where the task has a symmetry). A visual run
     (``env.from_pixels``) reads ``"pixels"``: the GP's feature step is the CNN of the ``encoder`` group,
     trained with the GP (deep kernel learning), ``novice.pixels`` overrides the GP's options, and the mirror
-    is a left-right flip of the frames.
+    is a left-right flip of the frames. ``gate`` (the run's ``gate`` group, optional): a GP novice also writes
+    what that gate reads beyond the std and the prior stds (the held-out reference of ``gate.prior=heldout``).
     """
     novice, env, task = novice_config(novice), EnvConfig.from_dict(env), TaskConfig.from_dict(task)
+    heldout = _heldout_keys(gate, novice)
     interface = probe(task, env) if interface is None else interface
     mapping, action_dim = interface.action_mapping, interface.action_dim
     pixels = env.from_pixels
@@ -262,7 +266,7 @@ def make_learner(
     encoder = EncoderConfig.from_dict(encoder)
     if pixels and encoder.objective == "state_estimate":
         return _state_estimate_learner(novice, env, encoder, state_feature, int(interface.obs_shape[-1]), mapping,
-                                       action_dim, mirror, device, seed, planes, pixel_shape, mirror_frames)
+                                       action_dim, mirror, device, seed, planes, pixel_shape, mirror_frames, heldout)
     gp_cfg = novice.for_pixels() if pixels else novice
     learner_options: dict[str, Any] = {}
     if pixels:
@@ -281,9 +285,28 @@ def make_learner(
         (feature, input_dim), obs_shape = state_inputs(), interface.obs_shape
     gp = GPPolicy(
         input_dim, action_dim, in_keys=[in_key], feature=feature, obs_shape=obs_shape, device=device,
-        config=gp_cfg.gp_options().replace(action_mapping=mapping),
+        config=gp_cfg.gp_options().replace(action_mapping=mapping), **heldout,
     )
     return GPLearner(gp, condition_online=gp_cfg.condition_online, mirror=mirror, **learner_options)
+
+
+def _heldout_keys(gate: Any, novice: Any) -> dict[str, str]:
+    """``GPPolicy``'s held-out keys when ``gate`` compares the std with the held-out reference, else ``{}``.
+    The reference needs an exact GP: a novice that may switch to a sparse one (``max_exact_points``) is refused."""
+    if gate is None:
+        return {}
+    gate = gate_config(gate)
+    if not getattr(gate, "reads_heldout", False):
+        return {}
+    if not isinstance(novice, GPNoviceConfig):
+        return {}  # check_gate_inputs refuses it, naming what the novice writes
+    if getattr(novice, "max_exact_points", None) is not None:
+        raise ValueError(
+            f"gate.prior=heldout with novice.max_exact_points={novice.max_exact_points!r} is not allowed: the held-out "
+            "reference std comes from the exact GP's leave-one-out predictions, which a sparse GP does not have. Set "
+            "novice.max_exact_points=null or gate.prior=total."
+        )
+    return {"heldout_std_key": HELDOUT_STD_KEYS["predictive"], "latent_heldout_std_key": HELDOUT_STD_KEYS["latent"]}
 
 
 def _float64(state):
@@ -294,7 +317,7 @@ def _float64(state):
 def _state_estimate_learner(novice: GPNoviceConfig, env: EnvConfig, encoder: EncoderConfig, state_feature,
                             obs_dim: int, mapping: str, action_dim: int, mirror: bool, device,
                             seed: int, planes: int, pixel_shape: tuple[int, ...],
-                            mirror_frames: Callable) -> StateEstimateLearner:
+                            mirror_frames: Callable, heldout: dict[str, str]) -> StateEstimateLearner:
     """The GP on the state a CNN estimates from the frames (``encoder.objective=state_estimate``): the state
     novice's GP options (``novice.pixels`` gives only the capacity; ``novice.estimate`` overrides them) on the encoder's estimate of the task's
     state feature (without one, of the whole state observation)."""
@@ -304,7 +327,7 @@ def _state_estimate_learner(novice: GPNoviceConfig, env: EnvConfig, encoder: Enc
     feature = make_pixel_encoder(dataclasses.replace(encoder, latent_dim=state_dim, state_weight=0.0), env, action_planes=planes)
     gp = GPPolicy(
         state_dim, action_dim, in_keys=["pixels"], feature=feature, obs_shape=pixel_shape, device=device,
-        config=gp_cfg.gp_options().replace(action_mapping=mapping),
+        config=gp_cfg.gp_options().replace(action_mapping=mapping), **heldout,
     )
     return StateEstimateLearner(
         gp, state_transform=state_feature if state_feature is not None else _float64, max_frames=encoder.max_frames, estimator_options=encoder.estimator_options(),

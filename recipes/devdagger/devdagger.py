@@ -73,7 +73,7 @@ def run(cfg: RecipeConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     else:
         env = make_training_env_fns(cfg, resumes=resumes)  # one picklable factory per worker
     learner = make_learner(cfg.novice, env=cfg.env, encoder=cfg.encoder, task=cfg.task, interface=interface,
-                           device=cfg.device, seed=cfg.seed)
+                           device=cfg.device, seed=cfg.seed, gate=cfg.gate)
     if not cfg.collector.in_process:  # in-process, DAggerTrainer checks the env's gate itself
         check_gate_inputs(make_gate(cfg.gate, seed=cfg.seed, action_mapping=interface.action_mapping), learner.policy,
                           novice=learner)

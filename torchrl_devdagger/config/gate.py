@@ -12,6 +12,7 @@ __all__ = [
     "GATE_NAMES",
     "GATE_STDS",
     "GATE_PRIORS",
+    "HELDOUT_STD_KEYS",
     "FLEET_GATES",
     "PACED_GATES",
     "GateConfig",
@@ -27,7 +28,9 @@ __all__ = [
 ]
 
 GATE_STDS = ("predictive", "latent")
-GATE_PRIORS = ("total", "latent", None)
+GATE_PRIORS = ("total", "latent", "heldout", None)
+#: Where a GP novice writes the held-out reference std that ``prior=heldout`` compares each std with.
+HELDOUT_STD_KEYS = {"predictive": "heldout_std", "latent": "latent_heldout_std"}
 #: Gates with a std and a threshold, which a fleet budget can rank by.
 FLEET_GATES = ("uncertainty", "quantile")
 #: Gates whose threshold a label budget can pace (``gate.pace``).
@@ -102,8 +105,10 @@ class UncertaintyGateConfig(GateConfig):
     Attributes:
         alpha: threshold multiplier, > 0 (the paper's: 0.7).
         std: ``predictive`` (the paper's: std of the likelihood) or ``latent`` (noise-free std of f).
-        prior: ``total`` (``sqrt(outputscale + noise)``) or ``latent`` (``sqrt(outputscale)``); ``null``:
-            total for the predictive std, latent for the latent one.
+        prior: ``total`` (``sqrt(outputscale + noise)``), ``latent`` (``sqrt(outputscale)``) or ``heldout``
+            (the std at which the novice makes its held-out errors, from the leave-one-out predictions of its
+            labels after each refit, in the units of ``std``; an exact GP novice only); ``null``: total for
+            the predictive std, latent for the latent one.
     """
 
     name: str = "uncertainty"
@@ -116,6 +121,11 @@ class UncertaintyGateConfig(GateConfig):
         self.alpha = check_positive(self.label("alpha"), self.alpha)
         self.std = check_choice(self.label("std"), self.std, GATE_STDS)
         self.prior = check_choice(self.label("prior"), self.prior, GATE_PRIORS)
+
+    @property
+    def reads_heldout(self) -> bool:
+        """Whether the gate compares the std with the novice's held-out reference (``prior=heldout``)."""
+        return self.prior == "heldout"
 
 
 @dataclasses.dataclass

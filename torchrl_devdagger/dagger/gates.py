@@ -18,6 +18,7 @@ from tensordict.utils import NestedKey
 from torchrl_devdagger._validation import check_choice, check_int, check_positive, check_probability
 from torchrl_devdagger.config.gate import (
     GATE_STDS,
+    HELDOUT_STD_KEYS,
     BetaMixtureGateConfig,
     QuantileGateConfig,
     UncertaintyGateConfig,
@@ -125,13 +126,22 @@ class UncertaintyGate(Gate):
       It queries where the GP is uncertain about f by more than a fraction of the total prior
       spread, so once a fit finds that the expert's labels are mostly explained by the mean and
       the rest is noise (the PID's unobservable integral term), it stops asking.
+    - ``prior="heldout"`` (with either std): ``std > alpha * heldout_std``, a threshold calibrated on the
+      novice's own held-out errors. After each refit the GP predicts each of its labels with that label
+      left out; ``heldout_std`` is the std at which those held-out errors were made (error-weighted,
+      :meth:`~torchrl_devdagger.modules.ExactGPPredictor.heldout_reference`), predictive or latent as
+      ``std``. It follows the std's scale where the outputscale does not (a collapsed outputscale makes
+      the ``total`` and ``latent`` thresholds unreachable): with ``alpha = 1`` the gate asks where the
+      novice is as uncertain as where it made its held-out errors. The novice writes it only when asked
+      (:class:`~torchrl_devdagger.modules.GPPolicy`'s ``heldout_std_key``, set by
+      :func:`~torchrl_devdagger.make_learner` for this gate).
 
     A GP whose fitted noise dominates its outputscale (a linear mean that explains the expert
     well) never goes below the predictive threshold once ``noise / (outputscale + noise) >
     alpha**2``: the paper's rule then queries on every step.
 
-    The prior stds are read from the data (``"prior_std"`` = sqrt(outputscale + noise) and
-    ``"latent_prior_std"`` = sqrt(outputscale), written by
+    The prior stds are read from the data (``"prior_std"`` = sqrt(outputscale + noise),
+    ``"latent_prior_std"`` = sqrt(outputscale), ``"heldout_std"`` and ``"latent_heldout_std"``, written by
     :class:`~torchrl_devdagger.modules.GPPolicy` beside its outputs), so the threshold is
     recomputed after every refit and travels with the novice to any worker. A step whose std entry
     is missing (no novice ran) queries.
@@ -151,7 +161,7 @@ class UncertaintyGate(Gate):
     Args:
         alpha (float): threshold multiplier, > 0 (the paper's is 0.7).
         std (str): ``"predictive"`` or ``"latent"``.
-        prior (str, optional): ``"total"`` or ``"latent"``; defaults to ``"total"`` for the
+        prior (str, optional): ``"total"``, ``"latent"`` or ``"heldout"``; defaults to ``"total"`` for the
             predictive std and ``"latent"`` for the latent std.
 
     Examples:
@@ -172,9 +182,10 @@ class UncertaintyGate(Gate):
         self.std = check_choice("gate.std", std, GATE_STDS)
         if prior is None:
             prior = "total" if self.std == "predictive" else "latent"
-        self.prior = check_choice("gate.prior", prior, ("total", "latent"))
+        self.prior = check_choice("gate.prior", prior, ("total", "latent", "heldout"))
         self.std_key: NestedKey = "scale" if self.std == "predictive" else "latent_scale"
-        self.prior_key: NestedKey = "prior_std" if self.prior == "total" else "latent_prior_std"
+        self.prior_key: NestedKey = {"total": "prior_std", "latent": "latent_prior_std"}.get(
+            self.prior, HELDOUT_STD_KEYS[self.std])
 
     def decide(self, tensordict: TensorDictBase) -> GateDecision:
         std = tensordict.get(self.std_key, None)

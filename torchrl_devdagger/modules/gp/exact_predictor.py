@@ -24,7 +24,7 @@ import math
 import torch
 from linear_operator.utils.cholesky import psd_safe_cholesky
 
-from torchrl_devdagger.modules.gp.predictor_base import PredictorBase
+from torchrl_devdagger.modules.gp.predictor_base import MIN_VARIANCE, PredictorBase
 
 __all__ = ["ExactGPPredictor"]
 #: spare rows of the per-point caches when append() reallocates them: max(_MIN_SPARE, n // _SPARE_FRACTION)
@@ -298,6 +298,51 @@ class ExactGPPredictor(PredictorBase):
         self.n = n + k
         self._set_weights()
         return True
+
+    # ------------------------------------------------------------------ held-out reference
+    def heldout_reference(self) -> torch.Tensor:
+        """The stds at which the GP makes its held-out errors: ``[2, m]`` float64 in output units (predictive, latent).
+
+        From the leave-one-out predictions of the training points with the hyperparameters and the mean function
+        fixed (Rasmussen and Williams 2006, eq. 5.12): residual ``r_i = [K^{-1} y~]_i / [K^{-1}]_ii`` and predictive
+        variance ``v_i = 1 / [K^{-1}]_ii``. The reference is the error-weighted std
+        ``sqrt(sum_i r_i^2 / sum_i (r_i^2 / v_i))``: the std a query needs to be as uncertain as the points where
+        the held-out errors are, whatever the outputscale. The latent one uses ``v_i - noise``. Points that all
+        fit exactly (every ``r_i = 0``) give ``sqrt(mean v_i)``; no data gives the prior stds. Computed once per
+        predictor, at its first use (``O(n^3)``; a policy uses it on its first call after a refit), and kept
+        through :meth:`append`. With ``weight_prior_std`` the held-out variances include the weights' variance, as
+        the queries' do (the covariance ``K + H B H^T``), and the held-out means stay the plain ones, as theirs do.
+        """
+        cached = self.__dict__.get("_heldout")
+        if cached is not None:
+            return cached
+        if self.A is None or self.n == 0:
+            out = torch.stack((self.prior_std, self.latent_prior_std))
+        else:
+            n = self.n
+            L = self.factor()  # [m, n, n]: L_out / (ysd * c), L_out the factor of the kernel matrix in output units
+            scale = (self._stats[3] * self.scale_out).view(self.m, 1, 1)  # ysd * c, c = ysd * s
+            eye = torch.eye(n, dtype=L.dtype, device=L.device).expand_as(L)
+            Li = torch.linalg.solve_triangular(L, eye, upper=False).div_(scale)  # L_out^{-1}
+            z = self.z[:, :n] / self.scale_out.unsqueeze(-1)  # L_out^{-1} r, r the residuals in output units
+            diag = Li.square().sum(-2)  # diag(K^{-1}), [m, n]
+            a = (Li.mT @ z.unsqueeze(-1)).squeeze(-1)  # K^{-1} r
+            r2 = (a / diag).square()  # held-out residuals of the mean (which the weight variance leaves as it is)
+            if self.weight_GT is not None:  # the variance's covariance K + H B H^T: K^{-1} - L^{-T} G C G^T L^{-1}
+                GT, C = self.weight_GT[:, :, :n], self.weight_cov  # [m, p, n], [m, p, p]
+                M = GT @ Li  # [m, p, n]
+                diag = diag - torch.linalg.vecdot(M, C @ M, dim=1)
+            v = diag.reciprocal()  # held-out predictive variances
+            v_latent = (v - self.noise_var.unsqueeze(-1)).clamp_min(MIN_VARIANCE * self._stats[3].square().unsqueeze(-1))
+            total = r2.sum(-1)
+            fits = total > 0
+            tiny = torch.finfo(torch.float64).tiny
+            out = torch.stack([
+                torch.where(fits, (total / (r2 / var).sum(-1).clamp_min(tiny)).sqrt(), var.mean(-1).sqrt())
+                for var in (v, v_latent)
+            ])
+        self._heldout = out
+        return out
 
     # ------------------------------------------------------------------ queries
     def stacked(self, f: torch.Tensor) -> torch.Tensor:

@@ -40,7 +40,8 @@ from torchrl_devdagger.modules.gp.training_set import (
 
 __all__ = ["GPPolicy"]
 
-_WIRING = ("in_keys", "loc_key", "scale_key", "latent_scale_key", "action_key", "prior_std_key", "latent_prior_std_key")
+_WIRING = ("in_keys", "loc_key", "scale_key", "latent_scale_key", "action_key", "prior_std_key", "latent_prior_std_key",
+           "heldout_std_key", "latent_heldout_std_key")
 
 
 class GPPolicy(TensorDictModuleBase):
@@ -54,8 +55,11 @@ class GPPolicy(TensorDictModuleBase):
     (predictive std of the targets, ``sqrt(var_f + noise)``), ``latent_scale`` (std of f), ``action``
     and, unless their keys are None, ``prior_std`` ``= sqrt(outputscale + noise)`` and
     ``latent_prior_std`` (all but ``action`` ``[*batch, action_dim]``, one value per output): the
-    thresholds an uncertainty gate multiplies, travelling with the data of the step. Without data it
-    predicts the prior.
+    thresholds an uncertainty gate multiplies, travelling with the data of the step. With
+    ``heldout_std_key`` / ``latent_heldout_std_key`` set it also writes the stds at which the GP makes its
+    held-out errors (the error-weighted leave-one-out stds of its training points,
+    :meth:`~torchrl_devdagger.modules.ExactGPPredictor.heldout_reference`; exact GP only), the
+    reference of ``gate.prior=heldout``. Without data it predicts the prior.
 
     ``action`` follows ``action_mapping`` (:class:`~torchrl_devdagger.config.GPConfig`):
 
@@ -77,6 +81,8 @@ class GPPolicy(TensorDictModuleBase):
         in_keys (sequence of NestedKey): observation key(s). Defaults to ``("observation",)``.
         loc_key, scale_key, latent_scale_key, action_key, prior_std_key, latent_prior_std_key (NestedKey):
             output keys (the last two may be None: not written).
+        heldout_std_key, latent_heldout_std_key (NestedKey, optional): where to write the held-out reference
+            stds (predictive and latent). Defaults to None: not computed, not written.
         feature (nn.Module, optional): applied to observations before the GP (e.g. :class:`FeatureScaling`
             or a :class:`~torchrl_devdagger.modules.PixelEncoder`), in eval mode for predictions.
         obs_shape (sequence of int, optional): observation shape, when ``feature`` is given (else
@@ -112,6 +118,8 @@ class GPPolicy(TensorDictModuleBase):
         action_key: NestedKey = "action",
         prior_std_key: NestedKey | None = "prior_std",
         latent_prior_std_key: NestedKey | None = "latent_prior_std",
+        heldout_std_key: NestedKey | None = None,
+        latent_heldout_std_key: NestedKey | None = None,
         feature: nn.Module | None = None,
         obs_shape: Sequence[int] | None = None,
         obs_dtype: torch.dtype | str | None = None,
@@ -153,8 +161,12 @@ class GPPolicy(TensorDictModuleBase):
         self.latent_scale_key, self.action_key = unravel_key(latent_scale_key), unravel_key(action_key)
         self.prior_std_key = None if prior_std_key is None else unravel_key(prior_std_key)
         self.latent_prior_std_key = None if latent_prior_std_key is None else unravel_key(latent_prior_std_key)
+        self.heldout_std_key = None if heldout_std_key is None else unravel_key(heldout_std_key)
+        self.latent_heldout_std_key = None if latent_heldout_std_key is None else unravel_key(latent_heldout_std_key)
+        self._heldout = self.heldout_std_key is not None or self.latent_heldout_std_key is not None
         self.out_keys = [self.loc_key, self.scale_key, self.latent_scale_key, self.action_key] + [
-            k for k in (self.prior_std_key, self.latent_prior_std_key) if k is not None
+            k for k in (self.prior_std_key, self.latent_prior_std_key, self.heldout_std_key,
+                        self.latent_heldout_std_key) if k is not None
         ]
         self._in_key_names = ", ".join(repr(k) for k in self.in_keys)
 
@@ -360,6 +372,14 @@ class GPPolicy(TensorDictModuleBase):
             tensordict.set(self.prior_std_key, prior)
         if self.latent_prior_std_key is not None:
             tensordict.set(self.latent_prior_std_key, latent_prior)
+        if self._heldout:
+            heldout, latent_heldout = self._cache.predictor.heldout_stds(loc)
+            if heldout.shape != loc.shape:
+                heldout, latent_heldout = heldout.expand(loc.shape), latent_heldout.expand(loc.shape)
+            if self.heldout_std_key is not None:
+                tensordict.set(self.heldout_std_key, heldout)
+            if self.latent_heldout_std_key is not None:
+                tensordict.set(self.latent_heldout_std_key, latent_heldout)
         return tensordict
 
     # ================================================================== fit, save, load

@@ -83,6 +83,23 @@ class PredictorBase:
             out = cached[key] = (prior.expand(like.shape), latent.expand(like.shape))
         return out
 
+    def heldout_stds(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(heldout_std, latent_heldout_std)`` expanded to ``like``'s shape ``[*batch, m]`` (cached views, as
+        :meth:`prior_stds`): the error-weighted leave-one-out stds of :meth:`heldout_reference`."""
+        key = (like.shape, like.dtype, like.device)
+        cached = self.__dict__.setdefault("_heldout_stds", {})
+        out = cached.get(key)
+        if out is None:
+            if len(cached) >= 16:
+                cached.clear()
+            ref = self.heldout_reference().to(like)
+            out = cached[key] = (ref[0].expand(like.shape), ref[1].expand(like.shape))
+        return out
+
+    def heldout_reference(self) -> torch.Tensor:  # pragma: no cover - the subclasses'
+        """``[2, m]`` float64, output units: the predictive and latent stds at which the GP makes its held-out errors."""
+        raise NotImplementedError
+
     def _residual(self, F: torch.Tensor, Y: torch.Tensor) -> torch.Tensor:
         """Standardized residuals ``[m, k]`` of targets ``Y`` ``[k, m]`` from the mean function at features ``F`` ``[k, d]``."""
         input_mean, input_std, target_mean, target_std = self._stats

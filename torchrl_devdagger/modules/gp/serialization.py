@@ -136,7 +136,8 @@ def read_policy_file(path: str | Path, feature: nn.Module | None = None) -> tupl
     if feature is not None and feature_cfg is None:
         raise ValueError(f"GPPolicy.load({str(path)!r}): the policy was saved without a feature module, but feature= was given.")
     cfg["in_keys"] = [plain_to_key(k) for k in cfg["in_keys"]]
-    for k in ("loc_key", "scale_key", "latent_scale_key", "action_key", "prior_std_key", "latent_prior_std_key"):
+    for k in ("loc_key", "scale_key", "latent_scale_key", "action_key", "prior_std_key", "latent_prior_std_key",
+              "heldout_std_key", "latent_heldout_std_key"):
         if cfg.get(k) is not None:
             cfg[k] = plain_to_key(cfg[k])
     cfg["obs_dtype"] = str_to_dtype(cfg["obs_dtype"]) if cfg.get("obs_dtype") else None

@@ -164,6 +164,14 @@ class SparseGPPredictor(PredictorBase):
         return True
 
     # ------------------------------------------------------------------ queries
+    def heldout_reference(self) -> torch.Tensor:
+        """Not available: the leave-one-out reference needs the exact GP's factor (raises ``ValueError``)."""
+        raise ValueError(
+            "The held-out reference std (gate.prior=heldout, GPPolicy(heldout_std_key=...)) needs an exact GP: this "
+            f"novice switched to a sparse GP past max_exact_points ({self.n} points). Set novice.max_exact_points=null "
+            "or use gate.prior=total."
+        )
+
     def stacked(self, f: torch.Tensor) -> torch.Tensor:
         """``[3, m, N]`` float64: predictive mean, ``sqrt(var_f + noise)`` and ``sqrt(var_f)`` at features ``f`` ``[N, d]``."""
         N = f.shape[0]
