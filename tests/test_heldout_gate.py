@@ -166,3 +166,22 @@ def test_heldout_prior_is_a_config_choice_and_the_sparse_gp_refuses_it():
     sparse = SparseGPPredictor(X, Y, X[:4], **hp)
     with pytest.raises(ValueError, match="exact GP"):
         sparse.heldout_reference()
+
+
+@pytest.mark.parametrize("std", ["predictive", "latent"])
+def test_heldout_gate_does_not_ask_on_rounding_where_the_outputscale_collapsed(std):
+    """Labels a linear mean explains exactly: the outputscale collapses and every latent std sits on its floor.
+    The reference is never below that floor, so no query comes from a rounding error (it did before the clamp)."""
+    torch.manual_seed(0)
+    policy = GPPolicy(2, 1, mean="linear", heldout_std_key="heldout_std", latent_heldout_std_key="latent_heldout_std")
+    X = torch.randn(30, 2, dtype=F64) * 0.3
+    policy.set_data(X, X @ torch.tensor([[1.0], [0.5]], dtype=F64) + 1e-3 * torch.randn(30, 1, dtype=F64))
+    policy.fit()
+    assert policy.gp.hyperparameters()["outputscale"].item() < 1e-8  # collapsed
+    td = policy(TensorDict(observation=torch.randn(200, 2, dtype=F64) * 0.3, batch_size=[200]))
+    floor = policy._cache.predictor.min_var2.squeeze(-1).sqrt()[0 if std == "predictive" else 1]
+    gate = UncertaintyGate(alpha=1.0, std=std, prior="heldout")
+    assert (td[gate.prior_key] >= floor).all()
+    if std == "latent":  # every latent std is the floor: nothing to rank, no query
+        torch.testing.assert_close(td["latent_scale"], floor.expand(200, 1).to(td["latent_scale"]))
+        assert not gate.decide(td).query.any()

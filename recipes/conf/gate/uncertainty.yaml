@@ -7,5 +7,6 @@ defaults:
 name: uncertainty
 alpha: 0.7
 std: latent              # predictive (the paper's) | latent: the noise-free std of f
-prior: total             # total: sqrt(outputscale + noise) | latent: sqrt(outputscale)
+prior: total             # total: sqrt(outputscale + noise) | latent: sqrt(outputscale) | heldout: the std of the
+                         # novice's held-out errors after each refit (leave-one-out; docs/dagger-loop.md#gates)
 warmup_steps: 20         # the expert drives and labels the first steps (counted apart as forced labels)

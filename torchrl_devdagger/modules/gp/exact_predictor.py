@@ -308,7 +308,9 @@ class ExactGPPredictor(PredictorBase):
         variance ``v_i = 1 / [K^{-1}]_ii``. The reference is the error-weighted std
         ``sqrt(sum_i r_i^2 / sum_i (r_i^2 / v_i))``: the std a query needs to be as uncertain as the points where
         the held-out errors are, whatever the outputscale. The latent one uses ``v_i - noise``. Points that all
-        fit exactly (every ``r_i = 0``) give ``sqrt(mean v_i)``; no data gives the prior stds. Computed once per
+        fit exactly (every ``r_i = 0``) give ``sqrt(mean v_i)``; no data gives the prior stds. It is never below
+        the floor a query's std is clamped to (``sqrt(noise)``, and GPyTorch's minimum variance for the latent
+        std), so a GP whose stds all sit on the floor (a collapsed outputscale) never crosses it. Computed once per
         predictor, at its first use (``O(n^3)``; a policy uses it on its first call after a refit), and kept
         through :meth:`append`. With ``weight_prior_std`` the held-out variances include the weights' variance, as
         the queries' do (the covariance ``K + H B H^T``), and the held-out means stay the plain ones, as theirs do.
@@ -341,6 +343,9 @@ class ExactGPPredictor(PredictorBase):
                 torch.where(fits, (total / (r2 / var).sum(-1).clamp_min(tiny)).sqrt(), var.mean(-1).sqrt())
                 for var in (v, v_latent)
             ])
+            # never below the floor a query's std is clamped to: where every std sits on it (a collapsed
+            # outputscale) the gate must not ask on a rounding error of the reference
+            out = torch.maximum(out, self.min_var2.squeeze(-1).sqrt())
         self._heldout = out
         return out
 
