@@ -44,12 +44,11 @@ def _reference(r2, v):
     return (r2.sum(0) / (r2 / v).sum(0)).sqrt()
 
 
-@pytest.mark.parametrize("options", [{}, {"weight_prior_std": 0.7, "basis_bias": True}], ids=["plain", "weights"])
-@pytest.mark.parametrize("mean", ["constant", "linear"])
+@pytest.mark.parametrize(("mean", "options"), [("constant", {}), ("linear", {}),
+                                               ("linear", {"weight_prior_std": 0.7, "basis_bias": True})],
+                         ids=["constant", "linear", "linear-weight-variance"])
 @pytest.mark.parametrize("m", [1, 2])
 def test_heldout_reference_equals_the_leave_one_out_predictions(m, mean, options):
-    if options and mean == "constant":
-        pytest.skip("the weight variance needs a linear mean")
     g = torch.Generator().manual_seed(10 * m + len(mean))
     X, Y = torch.randn(11, 2, generator=g, dtype=F64) * 2, torch.randn(11, m, generator=g, dtype=F64)
     hp = _hyperparameters(m, 2, g, mean)
