@@ -215,6 +215,9 @@ class EncoderConfig(DeepKernelFit):
         estimator_batch_size: frames per step of a state-estimator fit.
         estimator_lr: learning rate of a state-estimator fit.
         estimator_weight_decay: decoupled weight decay of a state-estimator fit.
+        estimator_shift: each training frame stack of a state-estimator fit is moved sideways by a random
+            whole number of pixels up to this many (edge columns repeated), a different shift each step: the
+            state targets do not depend on where the cart is in the frame. 0: no shift.
         max_frames: frames (with their states) a state-estimate novice keeps; the oldest are dropped.
     """
 
@@ -234,6 +237,7 @@ class EncoderConfig(DeepKernelFit):
     estimator_batch_size: int = 64
     estimator_lr: float = 1e-3
     estimator_weight_decay: float = 0.0
+    estimator_shift: int = 0
     max_frames: int = 5000
 
     @classmethod
@@ -261,6 +265,7 @@ class EncoderConfig(DeepKernelFit):
         self.estimator_batch_size = check_int(self.label("estimator_batch_size"), self.estimator_batch_size, minimum=1)
         self.estimator_lr = check_positive(self.label("estimator_lr"), self.estimator_lr)
         self.estimator_weight_decay = check_non_negative(self.label("estimator_weight_decay"), self.estimator_weight_decay)
+        self.estimator_shift = check_int(self.label("estimator_shift"), self.estimator_shift, minimum=0)
         self.max_frames = check_int(self.label("max_frames"), self.max_frames, minimum=1, maximum=MAX_FRAMES)
         if self.objective == "state_estimate" and (self.state_weight > 0 or self.ssl_weight > 0):
             which = "state_weight" if self.state_weight > 0 else "ssl_weight"
@@ -273,7 +278,7 @@ class EncoderConfig(DeepKernelFit):
     def estimator_options(self) -> dict:
         """The keywords of :func:`~torchrl_devdagger.modules.fit_state_estimator` these fields set."""
         return {"steps": self.estimator_steps, "batch_size": self.estimator_batch_size, "lr": self.estimator_lr,
-                "weight_decay": self.estimator_weight_decay}
+                "weight_decay": self.estimator_weight_decay, "shift": self.estimator_shift}
 
     def estimator_schedule(self) -> dict:
         """The :class:`~torchrl_devdagger.dagger.StateEstimateLearner` options these fields set (beside the fit's)."""

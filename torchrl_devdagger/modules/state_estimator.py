@@ -23,7 +23,7 @@ from torchrl_devdagger.config._base import check_non_negative
 from torchrl_devdagger.modules.batchnorm import recompute_batchnorm_statistics
 from torchrl_devdagger.modules.gp.training_set import short_error
 
-__all__ = ["StateEstimatorFitResult", "fit_state_estimator", "state_estimate_error"]
+__all__ = ["StateEstimatorFitResult", "fit_state_estimator", "shift_sideways", "state_estimate_error"]
 
 
 @dataclass
@@ -65,6 +65,20 @@ def state_estimate_error(encoder: nn.Module, frames: torch.Tensor, targets: torc
         encoder.train(was_training)
 
 
+def shift_sideways(frames: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+    """``frames`` ``[n, C, H, W]`` with frame ``i`` moved right by ``offsets[i]`` pixels (left if negative), the
+    edge column repeated where the frame moved away from it.
+
+    Examples:
+        >>> frames = torch.arange(4.0).view(1, 1, 1, 4)
+        >>> shift_sideways(frames, torch.tensor([1])).flatten().tolist()
+        [0.0, 0.0, 1.0, 2.0]
+    """
+    n, _, _, width = frames.shape
+    columns = (torch.arange(width, device=frames.device) - offsets.to(frames.device).view(n, 1)).clamp_(0, width - 1)
+    return frames.gather(-1, columns.view(n, 1, 1, width).expand(frames.shape))
+
+
 def _as_float(frames: torch.Tensor) -> torch.Tensor:
     return frames.float() / 255.0 if frames.dtype == torch.uint8 else frames.float()
 
@@ -78,6 +92,7 @@ def fit_state_estimator(
     batch_size: int = 64,
     lr: float = 1e-3,
     weight_decay: float = 0.0,
+    shift: int = 0,
     generator: torch.Generator | None = None,
 ) -> StateEstimatorFitResult:
     """Trains ``encoder`` to map ``frames`` onto ``targets`` by mean squared error (warm-started).
@@ -101,6 +116,10 @@ def fit_state_estimator(
         batch_size (int): frames per step. Defaults to 64.
         lr (float): Adam's learning rate. Defaults to 1e-3.
         weight_decay (float): AdamW's decoupled weight decay. Defaults to 0.
+        shift (int): each mini-batch frame stack is moved sideways by a random whole number of pixels in
+            ``[-shift, shift]`` (its edge columns repeated; all channels alike), drawn from ``generator``:
+            for targets that do not depend on the horizontal position in the frame (the pole's angle and
+            its rate, wherever the cart is). Defaults to 0 (none).
         generator (torch.Generator, optional): the mini-batch order (default: torch's global RNG).
 
     Returns:
@@ -122,6 +141,7 @@ def fit_state_estimator(
     batch_size = check_int("fit_state_estimator(batch_size)", batch_size, minimum=1)
     lr = check_positive("fit_state_estimator(lr)", lr)
     weight_decay = check_non_negative("fit_state_estimator(weight_decay)", weight_decay)
+    shift = check_int("fit_state_estimator(shift)", shift, minimum=0)
     if frames.ndim != 4 or targets.ndim != 2 or frames.shape[0] != targets.shape[0]:
         raise ValueError(
             f"fit_state_estimator: frames {tuple(frames.shape)} and targets {tuple(targets.shape)} must be "
@@ -148,7 +168,10 @@ def fit_state_estimator(
                 order, cursor = torch.randperm(n, generator=generator), 0
             idx = order[cursor : cursor + batch_size]
             cursor += len(idx)
-            loss = (encoder(_as_float(frames[idx])) - targets[idx]).square().mean()
+            batch = _as_float(frames[idx])
+            if shift:
+                batch = shift_sideways(batch, torch.randint(-shift, shift + 1, (len(idx),), generator=generator))
+            loss = (encoder(batch) - targets[idx]).square().mean()
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"non-finite loss {float(loss.detach())} at step {step}")
             optimizer.zero_grad(set_to_none=True)
