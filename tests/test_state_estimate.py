@@ -254,3 +254,47 @@ def test_no_refit_before_the_first_label_even_when_the_encoder_wants_one(tmp_pat
     assert results["expert_labels"] == 0 and results["train"]["refits"] == 0 and results["train"]["frames"] == 60
     # the diagnostics measure the label-free novice too (they took the frames for training states once)
     assert results["calibration"]["n"] > 0 and len(results["calibration"]["state_estimate_rmse"]) == 2
+
+
+def _row_frames(n: int, columns: tuple[int, int], size: int = 16, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Frames of a bright square whose row is the target, at a column drawn from ``columns`` (which it ignores)."""
+    g = torch.Generator().manual_seed(seed)
+    cols = torch.randint(columns[0], columns[1], (n,), generator=g)
+    rows = torch.randint(2, size - 3, (n,), generator=g)
+    frames = torch.zeros(n, 6, size, size)
+    for i in range(n):
+        frames[i, :, rows[i] : rows[i] + 2, cols[i] : cols[i] + 2] = 1.0
+    return frames, (rows.float() - (size - 2) / 2).unsqueeze(-1)
+
+
+def test_shift_sideways_moves_each_frame_and_repeats_its_edge():
+    from torchrl_devdagger.modules.state_estimator import shift_sideways
+
+    frames = torch.arange(2 * 6 * 4 * 5, dtype=torch.float32).view(2, 6, 4, 5)
+    out = shift_sideways(frames, torch.tensor([2, -1]))
+    torch.testing.assert_close(out[0, ..., 2:], frames[0, ..., :3])
+    torch.testing.assert_close(out[0, ..., :2], frames[0, ..., :1].expand(6, 4, 2))
+    torch.testing.assert_close(out[1, ..., :4], frames[1, ..., 1:])
+    torch.testing.assert_close(out[1, ..., 4], frames[1, ..., 4])
+    torch.testing.assert_close(shift_sideways(frames, torch.zeros(2, dtype=torch.long)), frames)
+
+
+def test_estimator_shift_carries_a_position_free_target_to_columns_it_never_saw():
+    """Trained on squares in columns 2-5 only, tested in columns 9-12: the sideways shift carries the row
+    estimate over; without it the error there is larger."""
+    frames, targets = _row_frames(256, (2, 6))
+    far_frames, far_targets = _row_frames(128, (9, 13), seed=1)
+    errors = {}
+    for shift in (0, 6):
+        torch.manual_seed(0)
+        encoder = PixelEncoder(1, image_size=16, blocks=2)
+        result = fit_state_estimator(encoder, frames, targets, steps=300, batch_size=32, lr=3e-3, shift=shift,
+                                     generator=torch.Generator().manual_seed(0))
+        assert result.success
+        errors[shift] = state_estimate_error(encoder, far_frames, far_targets).item()
+    assert errors[6] < 0.7 * errors[0], errors
+    with pytest.raises(ValueError, match="shift"):
+        fit_state_estimator(PixelEncoder(1, image_size=16, blocks=2), frames, targets, shift=-1)
+    with pytest.raises(ValueError, match="encoder.estimator_shift"):
+        EncoderConfig.from_dict({"objective": "state_estimate", "estimator_shift": -2})
+    assert EncoderConfig.from_dict({"estimator_shift": 3}).estimator_options()["shift"] == 3
