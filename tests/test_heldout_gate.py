@@ -6,7 +6,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_devdagger.factories import make_learner
-from torchrl_devdagger.config import UncertaintyGateConfig, gate_config
+from torchrl_devdagger.config import RecipeConfig, UncertaintyGateConfig, gate_config
 from torchrl_devdagger.dagger import UncertaintyGate, check_gate_inputs
 from torchrl_devdagger.modules import ExactGPPredictor, GPPolicy, SparseGPPredictor
 
@@ -150,13 +150,17 @@ def test_make_learner_writes_what_a_heldout_gate_reads():
     assert "heldout_std" not in make_learner({"kind": "gp"}, gate={"name": "uncertainty"}).policy.out_keys
     with pytest.raises(ValueError, match="latent_heldout_std"):  # a novice without it: refused, not a silent BC
         check_gate_inputs(UncertaintyGate(std="latent", prior="heldout"), make_learner({"kind": "gp"}).policy)
-    with pytest.raises(ValueError, match="max_exact_points=500"):
-        make_learner({"kind": "gp", "max_exact_points": 500}, gate=gate)
+    with pytest.raises(ValueError, match="max_exact_points=500"):  # the run's config refuses it before anything runs
+        RecipeConfig.from_dict({"novice": {"kind": "gp", "max_exact_points": 500, "inducing_points": 100}, "gate": gate})
+    RecipeConfig.from_dict({"novice": {"kind": "gp", "max_exact_points": 500, "inducing_points": 100}})  # allowed with the prior's threshold
 
 
 def test_heldout_prior_is_a_config_choice_and_the_sparse_gp_refuses_it():
     assert gate_config({"name": "uncertainty", "prior": "heldout"}).reads_heldout
     assert not UncertaintyGateConfig().reads_heldout
+    assert gate_config({"name": "uncertainty", "prior": "heldout"}).novice_keys() == {
+        "heldout_std_key": "heldout_std", "latent_heldout_std_key": "latent_heldout_std"}
+    assert UncertaintyGateConfig().novice_keys() == {} and gate_config({"name": "quantile"}).novice_keys() == {}
     with pytest.raises(ValueError, match="heldout"):
         gate_config({"name": "uncertainty", "prior": "held_out"})
     g = torch.Generator().manual_seed(5)

@@ -29,7 +29,6 @@ from torchrl_devdagger.config import (
     gate_config,
     novice_config,
 )
-from torchrl_devdagger.config.gate import HELDOUT_STD_KEYS
 from torchrl_devdagger.config.novice import FEATURES
 from torchrl_devdagger.config.task import TaskConfig
 from torchrl_devdagger.config.recipe import ENSEMBLE_PIXELS_ERROR, check_encoder_frames, check_gp_buffers
@@ -221,7 +220,7 @@ def make_learner(
     what that gate reads beyond the std and the prior stds (the held-out reference of ``gate.prior=heldout``).
     """
     novice, env, task = novice_config(novice), EnvConfig.from_dict(env), TaskConfig.from_dict(task)
-    heldout = _heldout_keys(gate, novice)
+    heldout = gate_config(gate).novice_keys() if gate is not None else {}
     interface = probe(task, env) if interface is None else interface
     mapping, action_dim = interface.action_mapping, interface.action_dim
     pixels = env.from_pixels
@@ -288,25 +287,6 @@ def make_learner(
         config=gp_cfg.gp_options().replace(action_mapping=mapping), **heldout,
     )
     return GPLearner(gp, condition_online=gp_cfg.condition_online, mirror=mirror, **learner_options)
-
-
-def _heldout_keys(gate: Any, novice: Any) -> dict[str, str]:
-    """``GPPolicy``'s held-out keys when ``gate`` compares the std with the held-out reference, else ``{}``.
-    The reference needs an exact GP: a novice that may switch to a sparse one (``max_exact_points``) is refused."""
-    if gate is None:
-        return {}
-    gate = gate_config(gate)
-    if not getattr(gate, "reads_heldout", False):
-        return {}
-    if not isinstance(novice, GPNoviceConfig):
-        return {}  # check_gate_inputs refuses it, naming what the novice writes
-    if getattr(novice, "max_exact_points", None) is not None:
-        raise ValueError(
-            f"gate.prior=heldout with novice.max_exact_points={novice.max_exact_points!r} is not allowed: the held-out "
-            "reference std comes from the exact GP's leave-one-out predictions, which a sparse GP does not have. Set "
-            "novice.max_exact_points=null or gate.prior=total."
-        )
-    return {"heldout_std_key": HELDOUT_STD_KEYS["predictive"], "latent_heldout_std_key": HELDOUT_STD_KEYS["latent"]}
 
 
 def _float64(state):

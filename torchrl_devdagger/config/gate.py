@@ -92,6 +92,11 @@ class GateConfig(ConfigBase):
                              ">= 0 (0: no integral term).")
         self.pace_integral = float(self.pace_integral)
 
+    def novice_keys(self) -> dict[str, Any]:
+        """The output keys a :class:`~torchrl_devdagger.modules.GPPolicy` must write beyond its defaults for this gate
+        (its keyword arguments): ``{}`` but for ``prior=heldout``."""
+        return {}
+
     def gate_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of the gate class (the shared fields excluded)."""
         shared = {f.name for f in dataclasses.fields(GateConfig)}
@@ -126,6 +131,11 @@ class UncertaintyGateConfig(GateConfig):
     def reads_heldout(self) -> bool:
         """Whether the gate compares the std with the novice's held-out reference (``prior=heldout``)."""
         return self.prior == "heldout"
+
+    def novice_keys(self) -> dict[str, Any]:
+        if not self.reads_heldout:
+            return {}
+        return {"heldout_std_key": HELDOUT_STD_KEYS["predictive"], "latent_heldout_std_key": HELDOUT_STD_KEYS["latent"]}
 
 
 @dataclasses.dataclass

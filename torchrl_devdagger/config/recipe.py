@@ -308,6 +308,13 @@ class RecipeConfig(ConfigBase):
             check_encoder_frames(self.encoder, self.env)
             if isinstance(novice, GPNoviceConfig):
                 check_gp_buffers(self.gp_novice, self.env)
+        gp = self.gp_novice
+        if getattr(self.gate, "reads_heldout", False) and gp is not None and gp.max_exact_points is not None:
+            raise ValueError(
+                f"gate.prior=heldout with novice.max_exact_points={gp.max_exact_points!r} is not allowed: the held-out "
+                "reference std comes from the exact GP's leave-one-out predictions, which a sparse GP does not have. "
+                "Set novice.max_exact_points=null or gate.prior=total."
+            )
 
     def to_dict(self) -> dict[str, Any]:
         out = super().to_dict()

@@ -372,14 +372,10 @@ class GPPolicy(TensorDictModuleBase):
             tensordict.set(self.prior_std_key, prior)
         if self.latent_prior_std_key is not None:
             tensordict.set(self.latent_prior_std_key, latent_prior)
-        if self._heldout:
-            heldout, latent_heldout = self._cache.predictor.heldout_stds(loc)
-            if heldout.shape != loc.shape:
-                heldout, latent_heldout = heldout.expand(loc.shape), latent_heldout.expand(loc.shape)
-            if self.heldout_std_key is not None:
-                tensordict.set(self.heldout_std_key, heldout)
-            if self.latent_heldout_std_key is not None:
-                tensordict.set(self.latent_heldout_std_key, latent_heldout)
+        if self._heldout:  # views expanded to loc's shape, as the prior stds
+            for key, std in zip((self.heldout_std_key, self.latent_heldout_std_key), self._cache.predictor.heldout_stds(loc)):
+                if key is not None:
+                    tensordict.set(key, std)
         return tensordict
 
     # ================================================================== fit, save, load
