@@ -134,7 +134,7 @@ class UncertaintyGate(Gate):
       the ``total`` and ``latent`` thresholds unreachable): with ``alpha = 1`` the gate asks where the
       novice is as uncertain as where it made its held-out errors. The novice writes it only when asked
       (:class:`~torchrl_devdagger.modules.GPPolicy`'s ``heldout_std_key``, set by
-      :func:`~torchrl_devdagger.make_learner` for this gate).
+      :func:`~torchrl_devdagger.factories.make_learner` for this gate).
 
     A GP whose fitted noise dominates its outputscale (a linear mean that explains the expert
     well) never goes below the predictive threshold once ``noise / (outputscale + noise) >
