@@ -24,7 +24,7 @@ import math
 import torch
 from linear_operator.utils.cholesky import psd_safe_cholesky
 
-from torchrl_devdagger.modules.gp.predictor_base import MIN_VARIANCE, PredictorBase
+from torchrl_devdagger.modules.gp.predictor_base import PredictorBase
 
 __all__ = ["ExactGPPredictor"]
 #: spare rows of the per-point caches when append() reallocates them: max(_MIN_SPARE, n // _SPARE_FRACTION)
@@ -335,7 +335,8 @@ class ExactGPPredictor(PredictorBase):
                 M = GT @ Li  # [m, p, n]
                 diag = diag - torch.linalg.vecdot(M, C @ M, dim=1)
             v = diag.reciprocal()  # held-out predictive variances
-            v_latent = (v - self.noise_var.unsqueeze(-1)).clamp_min(MIN_VARIANCE * self._stats[3].square().unsqueeze(-1))
+            floor = self.min_var2.squeeze(-1)  # [2, m]: the predictive and latent variances' clamps
+            v_latent = (v - self.noise_var.unsqueeze(-1)).clamp_min(floor[1].unsqueeze(-1))
             total = r2.sum(-1)
             fits = total > 0
             tiny = torch.finfo(torch.float64).tiny
@@ -345,7 +346,7 @@ class ExactGPPredictor(PredictorBase):
             ])
             # never below the floor a query's std is clamped to: where every std sits on it (a collapsed
             # outputscale) the gate must not ask on a rounding error of the reference
-            out = torch.maximum(out, self.min_var2.squeeze(-1).sqrt())
+            out = torch.maximum(out, floor.sqrt())
         self._heldout = out
         return out
 

@@ -73,27 +73,28 @@ class PredictorBase:
     def prior_stds(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(prior_std, latent_prior_std)`` expanded to ``like``'s shape ``[*batch, m]``, in its dtype and on its
         device (cached views: do not modify)."""
-        key = (like.shape, like.dtype, like.device)
-        cached = self.__dict__.setdefault("_prior_stds", {})
-        out = cached.get(key)
-        if out is None:
-            if len(cached) >= 16:  # a few query shapes recur (one step, a batch): keep the cache small
-                cached.clear()
-            prior, latent = self.prior_std.to(like), self.latent_prior_std.to(like)
-            out = cached[key] = (prior.expand(like.shape), latent.expand(like.shape))
-        return out
+        return self._expanded("_prior_stds", self.prior_std, self.latent_prior_std, like)
 
     def heldout_stds(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(heldout_std, latent_heldout_std)`` expanded to ``like``'s shape ``[*batch, m]`` (cached views, as
         :meth:`prior_stds`): the error-weighted leave-one-out stds of :meth:`heldout_reference`."""
+        cached = self.__dict__.get("_heldout_stds", {}).get((like.shape, like.dtype, like.device))
+        if cached is not None:  # the per-step call: no reference lookup
+            return cached
+        reference = self.heldout_reference()
+        return self._expanded("_heldout_stds", reference[0], reference[1], like)
+
+    def _expanded(self, name: str, first: torch.Tensor, second: torch.Tensor,
+                  like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(first, second)`` (``[m]`` each) in ``like``'s dtype and device, expanded to its shape, cached per query
+        shape under ``name`` (a few shapes recur: one step, a batch)."""
         key = (like.shape, like.dtype, like.device)
-        cached = self.__dict__.setdefault("_heldout_stds", {})
+        cached = self.__dict__.setdefault(name, {})
         out = cached.get(key)
         if out is None:
             if len(cached) >= 16:
                 cached.clear()
-            ref = self.heldout_reference().to(like)
-            out = cached[key] = (ref[0].expand(like.shape), ref[1].expand(like.shape))
+            out = cached[key] = (first.to(like).expand(like.shape), second.to(like).expand(like.shape))
         return out
 
     def heldout_reference(self) -> torch.Tensor:  # pragma: no cover - the subclasses'
