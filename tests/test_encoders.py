@@ -187,3 +187,40 @@ def test_cuda_forward():
         out = enc(torch.rand(4, 6, 64, 64, device="cuda"))
         out.sum().backward()
         assert out.device.type == "cuda"
+
+
+# --------------------------------------------------------------------------------- frame differences
+def test_frame_differences_feed_the_first_conv_standardized_on_their_own():
+    """Two RGB frames and one action plane: the conv reads the 7 standardized channels, then the 3 differences
+    ``frame_1 - frame_0`` standardized by their own mean image and std; the plane is not differenced."""
+    enc = PixelEncoder(2, in_channels=7, image_size=16, blocks=2, frame_differences=True, frames=2)
+    assert enc.conv_in_channels == 10 and enc.conv[0].in_channels == 10
+    x = torch.rand(32, 7, 16, 16)
+    x[:, 3:6] = x[:, :3] + 0.01 * torch.randn(32, 3, 16, 16)  # a small motion on top of the same scene
+    enc.set_input_statistics(x)
+    diff = x[:, 3:6] - x[:, :3]
+    torch.testing.assert_close(enc.diff_mean, diff.mean(0))
+    torch.testing.assert_close(enc.diff_scale, (diff - diff.mean(0)).std())
+    assert float(enc.diff_scale) < 0.1 * float(enc.pixel_scale)  # the motion's own scale, not the scene's
+    seen = {}
+    enc.conv[0].register_forward_hook(lambda module, args, out: seen.update(input=args[0]))  # returns None
+    enc.eval()(x)
+    expected = torch.cat([(x - enc.pixel_mean) / enc.pixel_scale, (diff - enc.diff_mean) / enc.diff_scale], 1)
+    torch.testing.assert_close(seen["input"], expected)
+
+
+def test_frame_differences_round_trip_and_refuse_a_single_frame():
+    enc = PixelEncoder(2, image_size=16, blocks=2, frame_differences=True)
+    enc.set_input_statistics(torch.rand(8, 6, 16, 16))
+    clone = make_encoder(enc.config())
+    clone.load_state_dict(enc.state_dict())
+    x = torch.rand(4, 6, 16, 16)
+    torch.testing.assert_close(clone.eval()(x), enc.eval()(x))
+    assert clone.config()["frame_differences"] and clone.frames == 2
+    # an encoder saved before the option existed (no such keys) loads without the differences
+    old = {k: v for k, v in PixelEncoder(2, image_size=16, blocks=2).config().items() if not k.startswith("frame")}
+    assert make_encoder(old).conv_in_channels == 6 and "diff_mean" not in make_encoder(old).state_dict()
+    with pytest.raises(ValueError, match="at least 2 stacked frames"):
+        PixelEncoder(2, in_channels=3, image_size=16, blocks=2, frame_differences=True)
+    with pytest.raises(ValueError, match=r"PixelEncoder\(frames\)=3"):
+        PixelEncoder(2, in_channels=6, image_size=16, blocks=2, frames=3)

@@ -298,3 +298,48 @@ def test_estimator_shift_carries_a_position_free_target_to_columns_it_never_saw(
     with pytest.raises(ValueError, match="encoder.estimator_shift"):
         EncoderConfig.from_dict({"objective": "state_estimate", "estimator_shift": -2})
     assert EncoderConfig.from_dict({"estimator_shift": 3}).estimator_options()["shift"] == 3
+
+
+def _moving_patch_frames(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Two frames of a random static scene (a new one each sample) with a faint patch whose brightness
+    changes between them; the target is that change: motion, a few percent of the scene's intensity."""
+    g = torch.Generator().manual_seed(seed)
+    scene = torch.rand(n, 3, 16, 16, generator=g)
+    before, after = torch.rand(n, generator=g), torch.rand(n, generator=g)
+    patch = torch.zeros(3, 16, 16)
+    patch[:, 6:10, 6:10] = 0.1
+    frames = torch.cat([scene + before[:, None, None, None] * patch, scene + after[:, None, None, None] * patch], 1)
+    return frames, 10 * (after - before)[:, None]
+
+
+def test_frame_differences_let_the_estimator_read_a_faint_motion():
+    """The same fit with and without ``frame_differences``: the differences cancel the scene, so the held-out
+    error of the motion falls well below the error of the plain CNN (2.8 -> 0.24 with these seeds)."""
+    frames, targets = _moving_patch_frames(256)
+    test_frames, test_targets = _moving_patch_frames(256, seed=1)
+    errors = {}
+    for differences in (False, True):
+        torch.manual_seed(0)
+        encoder = PixelEncoder(1, image_size=16, blocks=2, frame_differences=differences)
+        result = fit_state_estimator(encoder, frames, targets, steps=300, batch_size=32, lr=3e-3,
+                                     generator=torch.Generator().manual_seed(0))
+        assert result.success
+        errors[differences] = state_estimate_error(encoder, test_frames, test_targets).item()
+    assert errors[True] < 0.3 * errors[False], errors
+    assert errors[True] < 0.25 * float(test_targets.std())  # and it reads the motion, not only less badly
+
+
+def test_encoder_frame_differences_is_checked_and_reaches_the_encoder():
+    from torchrl_devdagger.config import EnvConfig
+    from torchrl_devdagger.config.recipe import check_encoder_frames
+    from torchrl_devdagger.factories import make_pixel_encoder
+
+    with pytest.raises(ValueError, match="encoder.frame_differences"):
+        EncoderConfig.from_dict({"frame_differences": "sometimes"})
+    cfg = EncoderConfig.from_dict({"frame_differences": True})
+    with pytest.raises(ValueError, match=r"encoder.frame_differences=true with env.frames=1"):
+        check_encoder_frames(cfg, EnvConfig.from_dict({"from_pixels": True, "frames": 1}))
+    env = EnvConfig.from_dict({"from_pixels": True, "frames": 3, "previous_action": True})
+    encoder = make_pixel_encoder(cfg, env, action_planes=1)
+    assert (encoder.frames, encoder.in_channels, encoder.conv_in_channels) == (3, 10, 16)
+    assert make_pixel_encoder(EncoderConfig(), env, action_planes=1).conv_in_channels == 10

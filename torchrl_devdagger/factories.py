@@ -175,6 +175,8 @@ def make_pixel_encoder(cfg: EncoderConfig | Mapping | None, env: EnvConfig, stat
         channels=cfg.channels,
         architecture=cfg.architecture,
         state_head_dim=state_dim if cfg.state_weight > 0 else 0,
+        frame_differences=cfg.frame_differences,
+        frames=env.frames,
     )
 
 

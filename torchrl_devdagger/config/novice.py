@@ -219,6 +219,8 @@ class EncoderConfig(DeepKernelFit):
             whole number of pixels up to this many (edge columns repeated), a different shift each step: the
             state targets do not depend on where the cart is in the frame. 0: no shift.
         max_frames: frames (with their states) a state-estimate novice keeps; the oldest are dropped.
+        frame_differences: the CNN also reads the differences of consecutive stacked frames as extra input
+            channels, standardized on their own (``PixelEncoder(frame_differences=True)``); needs ``env.frames >= 2``.
     """
 
     _group: ClassVar[str] = "encoder"
@@ -239,6 +241,7 @@ class EncoderConfig(DeepKernelFit):
     estimator_weight_decay: float = 0.0
     estimator_shift: int = 0
     max_frames: int = 5000
+    frame_differences: bool = False
 
     @classmethod
     def label(cls, name: str) -> str:
@@ -267,6 +270,7 @@ class EncoderConfig(DeepKernelFit):
         self.estimator_weight_decay = check_non_negative(self.label("estimator_weight_decay"), self.estimator_weight_decay)
         self.estimator_shift = check_int(self.label("estimator_shift"), self.estimator_shift, minimum=0)
         self.max_frames = check_int(self.label("max_frames"), self.max_frames, minimum=1, maximum=MAX_FRAMES)
+        self.frame_differences = check_bool(self.label("frame_differences"), self.frame_differences)
         if self.objective == "state_estimate" and (self.state_weight > 0 or self.ssl_weight > 0):
             which = "state_weight" if self.state_weight > 0 else "ssl_weight"
             raise ValueError(

@@ -54,6 +54,11 @@ _GROUPS = {
 
 def check_encoder_frames(encoder: EncoderConfig, env: EnvConfig) -> None:
     """Refuses an encoder that does not fit the env's frames (each block halves them; the first linear layer's size)."""
+    if encoder.frame_differences and env.frames < 2:
+        raise ValueError(
+            f"encoder.frame_differences=true with env.frames={env.frames} is not allowed: the differences are taken "
+            "between consecutive stacked frames, so set env.frames >= 2 or encoder.frame_differences=false."
+        )
     frame_size = env.frame_size
     most_blocks = max(1, frame_size.bit_length() - 1)
     check_int("encoder.blocks", encoder.blocks, minimum=1, maximum=most_blocks)

@@ -141,6 +141,15 @@ class PixelEncoder(nn.Module):
         state_head_dim (int): if > 0, adds ``state_head = nn.Linear(latent_dim, state_head_dim)``,
             an auxiliary head regressing the simulator's state from the latent during deep kernel
             training (not used by :meth:`forward`). Defaults to 0 (no head).
+        frame_differences (bool): append the differences of consecutive stacked frames as extra input
+            channels (``frame_{i+1} - frame_i``, ``(frames - 1) * frame_channels`` of them), standardized by
+            their own mean image and residual std: the pole's sub-pixel motion is a few percent of a
+            pixel's intensity in the frames, but the whole signal of the difference. The first conv
+            could compute them; given explicitly they are not drowned by the static scene at
+            initialization. Channels after the frames (action planes) are kept as they are. Defaults to False.
+        frame_channels (int): channels of one frame (3: RGB). Defaults to 3.
+        frames (int, optional): frames stacked in the leading ``frames * frame_channels`` input channels.
+            Defaults to ``in_channels // frame_channels``.
 
     Raises:
         ValueError: for invalid arguments (naming the argument, its value and what is allowed) and,
@@ -157,6 +166,9 @@ class PixelEncoder(nn.Module):
         >>> small = PixelEncoder(2, in_channels=6, image_size=16, blocks=2, architecture="spectral_residual")
         >>> small(torch.rand(3, 5, 6, 16, 16)).shape
         torch.Size([3, 5, 2])
+        >>> moving = PixelEncoder(2, in_channels=7, frame_differences=True, frames=2)  # two RGB frames, one action plane
+        >>> moving.conv_in_channels, moving(torch.rand(5, 7, 64, 64)).shape
+        (10, torch.Size([5, 2]))
     """
 
     def __init__(
@@ -172,6 +184,9 @@ class PixelEncoder(nn.Module):
         spectral_coeff: float = 0.95,
         state_head_dim: int = 0,
         input_standardization: bool = True,
+        frame_differences: bool = False,
+        frame_channels: int = 3,
+        frames: int | None = None,
     ) -> None:
         super().__init__()
         latent_dim = check_int("PixelEncoder(latent_dim)", latent_dim, minimum=1)
@@ -186,6 +201,24 @@ class PixelEncoder(nn.Module):
                 f"PixelEncoder(spectral_coeff)={spectral_coeff!r} is not allowed: it must be in (0, 1) (the Lipschitz "
                 "bound of each residual branch; >= 1 lets a block collapse distinct inputs)."
             )
+        frame_channels = check_int("PixelEncoder(frame_channels)", frame_channels, minimum=1)
+        frames = in_channels // frame_channels if frames is None else check_int("PixelEncoder(frames)", frames, minimum=1)
+        if frames * frame_channels > in_channels:
+            raise ValueError(
+                f"PixelEncoder(frames)={frames} with frame_channels={frame_channels} needs {frames * frame_channels} input "
+                f"channels, more than in_channels={in_channels}: the frames are the leading channels of the input."
+            )
+        self.frame_differences = bool(frame_differences)
+        if self.frame_differences and frames < 2:
+            raise ValueError(
+                f"PixelEncoder(frame_differences=True) needs at least 2 stacked frames, got frames={frames} "
+                f"(in_channels={in_channels}, frame_channels={frame_channels}): stack more frames (env.frames) or turn "
+                "the differences off."
+            )
+        self.frame_channels = frame_channels
+        self.frames = frames
+        self.diff_channels = (frames - 1) * frame_channels if self.frame_differences else 0
+        self.conv_in_channels = in_channels + self.diff_channels
         if isinstance(image_size, (list, tuple)):
             if len(image_size) != 2:
                 raise ValueError(
@@ -220,7 +253,7 @@ class PixelEncoder(nn.Module):
 
         layers: list[nn.Module] = []
         if architecture == "plain":
-            c = in_channels
+            c = self.conv_in_channels
             for _ in range(blocks):
                 layers += [
                     nn.Conv2d(c, channels, 5, padding=2, bias=False),  # the batch norm's shift is the bias
@@ -231,7 +264,7 @@ class PixelEncoder(nn.Module):
                 c = channels
         else:
             hw = (height, width)
-            layers.append(_lipschitz_conv(in_channels, channels, hw, 1.0))
+            layers.append(_lipschitz_conv(self.conv_in_channels, channels, hw, 1.0))
             for _ in range(blocks):
                 hw = (hw[0] // 2, hw[1] // 2)
                 layers += [nn.AvgPool2d(2), _SpectralResidualBlock(channels, hw, spectral_coeff)]
@@ -256,6 +289,14 @@ class PixelEncoder(nn.Module):
         self.register_buffer("pixel_mean", torch.zeros(in_channels, height, width))
         self.register_buffer("pixel_scale", torch.ones(()))
         self.register_buffer("input_statistics_set", torch.zeros((), dtype=torch.bool))
+        if self.frame_differences:  # only then: state dicts of encoders without them keep their keys
+            self.register_buffer("diff_mean", torch.zeros(self.diff_channels, height, width))
+            self.register_buffer("diff_scale", torch.ones(()))
+
+    def _differences(self, x: torch.Tensor) -> torch.Tensor:
+        """``frame_{i+1} - frame_i`` of images ``x`` ``[N, C, H, W]`` (floats): ``[N, diff_channels, H, W]``."""
+        n = self.frames * self.frame_channels
+        return x[:, self.frame_channels : n] - x[:, : n - self.frame_channels]
 
     @torch.no_grad()
     def set_input_statistics(self, x: torch.Tensor) -> None:
@@ -268,10 +309,14 @@ class PixelEncoder(nn.Module):
                 f"got {tuple(x.shape)}."
             )
         x = x.to(self.pixel_mean.dtype) / (255.0 if not x.is_floating_point() else 1.0)
-        mean = x.mean(0)
-        scale = (x - mean).std()
-        self.pixel_mean.copy_(mean)
-        self.pixel_scale.copy_(scale if float(scale) > 1e-6 else torch.ones_like(scale))
+        pairs = [(x, self.pixel_mean, self.pixel_scale)]
+        if self.frame_differences:
+            pairs.append((self._differences(x), self.diff_mean, self.diff_scale))
+        for images, mean_buffer, scale_buffer in pairs:
+            mean = images.mean(0)
+            scale = (images - mean).std()
+            mean_buffer.copy_(mean)
+            scale_buffer.copy_(scale if float(scale) > 1e-6 else torch.ones_like(scale))
         self.input_statistics_set.fill_(True)
 
     @property
@@ -292,6 +337,9 @@ class PixelEncoder(nn.Module):
             "spectral_coeff": self.spectral_coeff,
             "state_head_dim": self.state_head_dim,
             "input_standardization": self.input_standardization,
+            "frame_differences": self.frame_differences,
+            "frame_channels": self.frame_channels,
+            "frames": self.frames,
         }
 
     def to_config(self) -> dict[str, Any]:
@@ -321,15 +369,21 @@ class PixelEncoder(nn.Module):
         x = x.reshape(-1, *shape)
         if x.shape[0] == 0:
             return x.new_zeros(*batch, self.latent_dim)
+        if self.frame_differences:
+            d = self._differences(x)
+            if self.input_standardization:
+                d = (d - self.diff_mean) / self.diff_scale
         if self.input_standardization:
             x = (x - self.pixel_mean) / self.pixel_scale
+        if self.frame_differences:
+            x = torch.cat([x, d], dim=1)
         z = self.head(self.conv(x))
         return z.reshape(*batch, self.latent_dim)
 
     def extra_repr(self) -> str:
         return (
             f"latent_dim={self.latent_dim}, architecture={self.architecture!r}, input_shape={self.input_shape}, "
-            f"blocks={self.blocks}, channels={self.channels}"
+            f"blocks={self.blocks}, channels={self.channels}, frame_differences={self.frame_differences}"
         )
 
 
@@ -372,7 +426,7 @@ def make_encoder(name_or_cfg: str | Mapping[str, Any] | PixelEncoder = "plain", 
         )
     cfg.update(overrides)
     allowed = ("latent_dim", "in_channels", "image_size", "architecture", "blocks", "channels", "hidden_sizes",
-               "spectral_coeff", "state_head_dim", "input_standardization")
+               "spectral_coeff", "state_head_dim", "input_standardization", "frame_differences", "frame_channels", "frames")
     unknown = sorted(set(cfg) - set(allowed))
     if unknown:
         raise ValueError(f"make_encoder: unknown config key(s) {unknown}; allowed: {', '.join(allowed)}.")

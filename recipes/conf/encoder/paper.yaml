@@ -7,6 +7,7 @@ defaults:
 
 architecture: plain          # plain | spectral_residual (distance-preserving, DUE/SNGP style)
 latent_dim: 4                # the paper tried 2, 4, 8, 16
+frame_differences: false     # true: the differences of consecutive frames as extra input channels
 max_iterations: 200          # joint Adam steps of a deep-kernel fit (early stopping on the loss)
 batch_size: 64               # frames encoded with graph per step (the MLL is over all latents)
 patience: 40
