@@ -123,7 +123,7 @@ def main() -> None:
         start1, rate1 = throughput(single, policy, frames, args.batch_per_worker)
         fns = worker_env_fns(cfg)
         startn, raten = throughput(fns, policy, frames, args.batch_per_worker * n)
-        rows.append((name, f"1 (in-process)", start1, rate1, 1.0))
+        rows.append((name, "1 (in-process)", start1, rate1, 1.0))
         rows.append((name, f"{n} (multiprocessing)", startn, raten, raten / rate1))
         if args.ray:
             import ray

@@ -2,7 +2,6 @@
 and the gates on several outputs."""
 from __future__ import annotations
 
-import math
 
 import pytest
 import torch

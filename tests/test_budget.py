@@ -3,7 +3,6 @@ novice drives; a gate that stops asking earlier uses fewer."""
 from __future__ import annotations
 
 import pytest
-import torch
 from tensordict import TensorDict
 
 from builders import recipe_cfg, run_recipe

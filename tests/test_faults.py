@@ -2,11 +2,9 @@
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import pytest
 import torch
-import yaml
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.transforms import Transform
@@ -16,7 +14,6 @@ from torchrl_devdagger.dagger import AlwaysQuery, ExpertQueryTransform, find_tra
 from torchrl_devdagger.envs import (
     NonFiniteGuard,
     NonFiniteObservationError,
-    RenderFrames,
     make_cartpole_env,
     make_env,
 )

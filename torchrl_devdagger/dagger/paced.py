@@ -4,7 +4,6 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import torch
 from tensordict import TensorDictBase
 
 from torchrl_devdagger._validation import check_int, check_positive

@@ -1,7 +1,6 @@
 """The exact-GP novice as a TensorDict module: observation (features) to a continuous command, with its std."""
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any

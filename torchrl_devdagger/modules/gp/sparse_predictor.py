@@ -136,7 +136,7 @@ class SparseGPPredictor(PredictorBase):
         self.n += k
 
     def _finalize(self) -> None:
-        m, M = self.m, self.num_inducing
+        m = self.m
         beta = (self.outputscale / self.noise).view(m, 1, 1)  # s / noise
         B = self.GGt * beta
         B.diagonal(dim1=-2, dim2=-1).add_(1.0)
