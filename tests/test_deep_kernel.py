@@ -20,7 +20,7 @@ from torchrl_devdagger.modules import (
     fit_deep_kernel,
     recompute_batchnorm_statistics,
 )
-from torchrl_devdagger.modules.gp.deep_kernel import _temporal_infonce
+from torchrl_devdagger.modules.gp.deep_kernel_data import temporal_infonce
 from torchrl_devdagger.modules.gp.deep_kernel_data import Batches, subset_rows
 from torchrl_devdagger.modules.gp.training_set import training_features
 
@@ -266,7 +266,7 @@ def test_temporal_contrastive_loss_on_unlabelled_pairs():
         res = fit_deep_kernel(policy, max_iterations=40, batch_size=None, **kwargs)
         assert res.success, res.message
         za, zb = policy.transform_inputs(test_pairs[:, 0]), policy.transform_inputs(test_pairs[:, 1])
-        held_out[ssl] = _temporal_infonce(za, zb, 1.0).item()
+        held_out[ssl] = temporal_infonce(za, zb, 1.0).item()
     # the contrastive objective generalizes to held-out pairs (chance level: log(64) = 4.16)
     assert held_out[True] < held_out[False] - 0.3, held_out
 
@@ -275,11 +275,11 @@ def test_infonce_is_low_for_matching_pairs():
     za = torch.randn(32, 4, dtype=torch.float64)
     zb = za + 0.01 * torch.randn_like(za)
     unrelated = torch.randn(32, 4, dtype=torch.float64)
-    assert _temporal_infonce(za, zb, 1.0) < 0.5 * _temporal_infonce(za, unrelated, 1.0)
-    assert _temporal_infonce(za, zb, 0.05) < 0.05  # a sharp temperature: each pair identified
-    assert _temporal_infonce(za, unrelated, 1.0) > math.log(32) - 1  # about chance level
+    assert temporal_infonce(za, zb, 1.0) < 0.5 * temporal_infonce(za, unrelated, 1.0)
+    assert temporal_infonce(za, zb, 0.05) < 0.05  # a sharp temperature: each pair identified
+    assert temporal_infonce(za, unrelated, 1.0) > math.log(32) - 1  # about chance level
     # invariant to the scale of the latents (standardized over the batch)
-    torch.testing.assert_close(_temporal_infonce(10 * za, 10 * zb, 1.0), _temporal_infonce(za, zb, 1.0))
+    torch.testing.assert_close(temporal_infonce(10 * za, 10 * zb, 1.0), temporal_infonce(za, zb, 1.0))
 
 
 # --------------------------------------------------------------------------------------- failures

@@ -18,7 +18,6 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from linear_operator.utils.errors import NotPSDError
 from torch import nn
 
@@ -33,7 +32,13 @@ from torchrl_devdagger.modules.gp.fitting import (
     optimize,
     restore_parameters,
 )
-from torchrl_devdagger.modules.gp.deep_kernel_data import Batches, check_aux_targets, check_pairs, subset_rows
+from torchrl_devdagger.modules.gp.deep_kernel_data import (
+    Batches,
+    check_aux_targets,
+    check_pairs,
+    subset_rows,
+    temporal_infonce,
+)
 from torchrl_devdagger.modules.gp.model import exact_marginal_log_likelihood
 from torchrl_devdagger.modules.gp.policy import GPPolicy
 from torchrl_devdagger.modules.gp.training_set import short_error
@@ -85,21 +90,6 @@ def _encode_chunks(feature: nn.Module, X: torch.Tensor, chunk: int) -> torch.Ten
 def _standardize_like_policy(policy: GPPolicy, Z: torch.Tensor) -> torch.Tensor:
     mean, std = policy.input_statistics(Z, differentiable=True)
     return (Z - mean) / std
-
-
-def _standardize_free(Z: torch.Tensor) -> torch.Tensor:
-    mean = Z.mean(0)
-    std = Z.var(0, correction=0).clamp_min(1e-24).sqrt()
-    return (Z - mean) / std
-
-
-def _temporal_infonce(za: torch.Tensor, zb: torch.Tensor, temperature: float) -> torch.Tensor:
-    """Symmetric InfoNCE: each latent's positive is its pair's, the other pairs' are negatives."""
-    z = _standardize_free(torch.cat([za, zb], 0))
-    za, zb = z[: za.shape[0]], z[za.shape[0] :]
-    logits = -torch.cdist(za, zb).square() / temperature
-    target = torch.arange(za.shape[0], device=za.device)
-    return 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target))
 
 
 def _clone_state(module: nn.Module) -> dict[str, torch.Tensor]:
@@ -393,7 +383,7 @@ def _fit_impl(policy, options, X, Y, T, P, head, optimizer, objective, t0) -> De
                 j = ssl_batches.next()
                 pair = P[j]
                 zz = _encode(feature, torch.cat([pair[:, 0], pair[:, 1]], 0))
-                nce = _temporal_infonce(zz[: j.numel()], zz[j.numel() :], options.ssl_temperature)
+                nce = temporal_infonce(zz[: j.numel()], zz[j.numel() :], options.ssl_temperature)
                 loss = loss + options.ssl_weight * nce
                 terms["ssl"] = float(nce.detach())
             value = float(loss.detach())

@@ -1,10 +1,12 @@
-"""The inputs of a deep-kernel fit: mini-batches, MLL subsets, auxiliary targets and unlabelled pairs."""
+"""The inputs of a deep-kernel fit: mini-batches, MLL subsets, auxiliary targets, and unlabelled pairs with their
+temporal contrastive loss."""
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["Batches", "subset_rows", "check_aux_targets", "check_pairs"]
+__all__ = ["Batches", "subset_rows", "check_aux_targets", "check_pairs", "standardize_free", "temporal_infonce"]
 
 
 def subset_rows(n: int, size: int, batch: torch.Tensor | None, generator: torch.Generator) -> torch.Tensor:
@@ -95,3 +97,19 @@ def check_pairs(pairs, obs_shape, device) -> torch.Tensor:
     if P.is_floating_point() and not torch.isfinite(P).all():
         raise ValueError("fit_deep_kernel(unlabelled_pairs=...) contains non-finite values.")
     return P.to(device=device)  # the feature module takes them as they are (e.g. uint8 or float frames)
+
+
+def standardize_free(Z: torch.Tensor) -> torch.Tensor:
+    """``Z`` ``[n, d]`` standardized per column by its own mean and (population) std."""
+    mean = Z.mean(0)
+    std = Z.var(0, correction=0).clamp_min(1e-24).sqrt()
+    return (Z - mean) / std
+
+
+def temporal_infonce(za: torch.Tensor, zb: torch.Tensor, temperature: float) -> torch.Tensor:
+    """Symmetric InfoNCE: each latent's positive is its pair's, the other pairs' are negatives."""
+    z = standardize_free(torch.cat([za, zb], 0))
+    za, zb = z[: za.shape[0]], z[za.shape[0] :]
+    logits = -torch.cdist(za, zb).square() / temperature
+    target = torch.arange(za.shape[0], device=za.device)
+    return 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target))
