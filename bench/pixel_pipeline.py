@@ -17,7 +17,8 @@ render_mode="rgb_array")``, ``step`` + ``render()`` (and ``reset`` + ``render()`
 the same antialiased uint8 -> 64 x 64 float resize as ``ResizeFrames`` and the two-frame stack, in
 plain torch. Both run the same actions in alternating rounds; each rate is the median over the
 rounds, and the ratio is the TorchRL env's cost per step over the bare loop's (target <= 1.5x).
-The bare loop's frames are checked bit for bit against the env's. A last line splits one bare
+The bare loop's frames are checked bit for bit against the env's. The same rounds time the env with
+``crop="follow_cart"`` (``FollowCartCrop`` before the resize) against the whole-frame env. A last line splits one bare
 step into gymnasium's ``step``, its ``render()`` and the resize + stack (median ms of single calls,
 ``_timing.median_ms``) beside the median TorchRL step.
 
@@ -257,6 +258,7 @@ def main() -> None:
     loops = {
         "bare": BareGymnasiumLoop(args.seed),
         "torchrl": TorchRLLoop(make_cartpole_env(from_pixels=True, seed=args.seed)),
+        "follow_cart": TorchRLLoop(make_cartpole_env(from_pixels=True, crop="follow_cart", seed=args.seed)),
     }
     vs = interleaved_steps_per_second(loops, args.steps, args.seed, rounds=args.rounds)
     ratio = vs["bare"] / vs["torchrl"]
@@ -268,6 +270,10 @@ def main() -> None:
     print(
         f"ratio torchrl cost / bare cost: {ratio:.2f}x   target: <= 1.5x -> {'met' if ratio <= 1.5 else 'NOT met'}"
         f"   (same pixels as the env: {'yes' if same else 'NO'})"
+    )
+    print(
+        f"{'torchrl, crop=follow_cart (FollowCartCrop)':<44}{vs['follow_cart']:>10.1f}\n"
+        f"ratio follow_cart cost / whole-frame cost: {vs['torchrl'] / vs['follow_cart']:.2f}x"
     )
     parts = per_step_parts_ms(args.seed, 100 if args.quick else 300)
     bare_ms = parts["step"] + parts["render"] + parts["resize+stack"]

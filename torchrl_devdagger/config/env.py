@@ -8,6 +8,7 @@ from torchrl_devdagger._validation import check_bool, check_choice, check_int, c
 from torchrl_devdagger.config._base import ConfigBase, as_group, check_device
 
 __all__ = [
+    "CROP_NAMES",
     "EXPERT_NAMES",
     "NONFINITE_MODES",
     "PROTOCOLS",
@@ -20,6 +21,8 @@ __all__ = [
 
 #: How pixel frames are made: gymnasium's pygame renderer + resize, or drawn from the state in torch.
 RENDERERS = ("gymnasium", "fast")
+#: The named crops of cart-pole's frame: its cart band, or a window that follows the cart (gymnasium's renderer).
+CROP_NAMES = ("cart", "follow_cart")
 #: What a nan/inf in the state does: stop the run, or end that episode and go on.
 NONFINITE_MODES = ("raise", "skip_episode")
 #: The evaluation protocols (presets in :data:`PROTOCOLS`): cart-pole's two, and one per shipped task.
@@ -38,7 +41,8 @@ class EnvConfig(ConfigBase):
         from_pixels: the novice sees two stacked rendered frames (``"pixels"``), not the state.
         frame_size: side of the square frames, in [8, 1024].
         frames: frames stacked on the channel axis, in [1, 16].
-        crop: ``null`` (the whole frame), ``cart`` (the band holding the cart and pole) or ``[top, left, height, width]``
+        crop: ``null`` (the whole frame), ``cart`` (the band holding the cart and pole), ``follow_cart`` (a window
+            centred on the cart, found in each frame; ``renderer=gymnasium``) or ``[top, left, height, width]``
             (cart-pole only).
         renderer: ``gymnasium`` (its pygame renderer) or ``fast`` (torch, drawn from the cart-pole state).
         previous_action: from pixels, the action executed on the last step is appended to the frames as
@@ -67,9 +71,16 @@ class EnvConfig(ConfigBase):
             self.crop = tuple(check_int(f"{name('crop')}[{i}]", v, minimum=0) for i, v in enumerate(self.crop))
             if len(self.crop) != 4:
                 raise ValueError(f"{name('crop')}={list(self.crop)!r} is not allowed: pass [top, left, height, width], 'cart' or null.")
-        elif self.crop is not None and self.crop != "cart":
-            raise ValueError(f"{name('crop')}={self.crop!r} is not allowed: null, 'cart' or [top, left, height, width].")
+        elif self.crop is not None and self.crop not in CROP_NAMES:
+            raise ValueError(
+                f"{name('crop')}={self.crop!r} is not allowed: null, 'cart', 'follow_cart' or [top, left, height, width]."
+            )
         self.renderer = check_choice(name("renderer"), self.renderer, RENDERERS)
+        if self.crop == "follow_cart" and self.renderer != "gymnasium":
+            raise ValueError(
+                f"{name('crop')}=follow_cart with {name('renderer')}={self.renderer} is not allowed: the window finds "
+                f"the cart in gymnasium's rendered frame. Set {name('renderer')}=gymnasium, or {name('crop')}=cart."
+            )
         self.previous_action = check_bool(name("previous_action"), self.previous_action)
         if self.device is not None:
             self.device = check_device(name("device"), self.device)

@@ -7,6 +7,7 @@ from torchrl_devdagger.envs.continuous_cartpole import (
     register as register_continuous_cartpole,
 )
 from torchrl_devdagger.envs.fast_render import RenderFrames, render_cartpole
+from torchrl_devdagger.envs.follow_crop import CART_WINDOW, FollowCartCrop
 from torchrl_devdagger.envs.finite import NONFINITE_MODES, NonFiniteGuard, NonFiniteObservationError
 from torchrl_devdagger.envs.pixels import CART_CROP, ResizeFrames
 from torchrl_devdagger.envs.random_action import RandomActionTransform
@@ -15,9 +16,11 @@ register_continuous_cartpole()
 
 __all__ = [
     "CART_CROP",
+    "CART_WINDOW",
     "CONTINUOUS_CARTPOLE_ID",
     "ContinuousCartPoleEnv",
     "ENV_NAMES",
+    "FollowCartCrop",
     "NONFINITE_MODES",
     "NonFiniteGuard",
     "NonFiniteObservationError",

@@ -11,11 +11,12 @@ from torchrl.envs import Compose, StepCounter, TransformedEnv
 from torchrl.envs import GymEnv as _TorchRLGymEnv
 
 from torchrl_devdagger._validation import check_bool, check_choice, check_int, check_probability
-from torchrl_devdagger.config.env import RENDERERS  # the renderers the env group takes
+from torchrl_devdagger.config.env import CROP_NAMES, RENDERERS  # the crops and renderers the env group takes
 from torchrl_devdagger.envs.action_planes import PreviousActionPlanes
 from torchrl_devdagger.envs.continuous_cartpole import CONTINUOUS_CARTPOLE_ID, register
 from torchrl_devdagger.envs.fast_render import RenderFrames, check_crop
 from torchrl_devdagger.envs.finite import NONFINITE_MODES, NonFiniteGuard
+from torchrl_devdagger.envs.follow_crop import FollowCartCrop
 from torchrl_devdagger.envs.pixels import CART_CROP, CatFrames, ResizeFrames
 from torchrl_devdagger.envs.random_action import RandomActionTransform
 
@@ -102,8 +103,11 @@ def make_cartpole_env(
         frame_size (int): output frame height and width, at least 8.
         frames (int): number of consecutive frames stacked, at least 1.
         crop (tuple, str, optional): ``(top, left, height, width)`` window of the 400 x 600 frame
-            to keep before resizing, or ``"cart"`` for the band that holds the cart and pole
-            (:data:`~torchrl_devdagger.envs.pixels.CART_CROP`). ``None`` keeps the whole frame.
+            to keep before resizing, ``"cart"`` for the band that holds the cart and pole
+            (:data:`~torchrl_devdagger.envs.pixels.CART_CROP`), or ``"follow_cart"`` for a 200 x 200
+            window centred on the cart, found in each frame
+            (:class:`~torchrl_devdagger.envs.follow_crop.FollowCartCrop`; gymnasium's renderer only).
+            ``None`` keeps the whole frame.
         renderer (str): how the frames are made. ``"gymnasium"`` (default) renders gymnasium's
             600 x 400 frame with pygame and resizes it
             (:class:`~torchrl_devdagger.envs.pixels.ResizeFrames`); ``"fast"`` draws the small
@@ -156,10 +160,15 @@ def make_cartpole_env(
     random_action_prob = check_probability("random_action_prob", random_action_prob)
     on_nonfinite = check_choice("on_nonfinite", on_nonfinite, NONFINITE_MODES)
     previous_action = check_bool("previous_action", previous_action)
+    follow = isinstance(crop, str) and check_choice("crop", crop, CROP_NAMES) == "follow_cart"
     if isinstance(crop, str):
-        check_choice("crop", crop, ("cart",))
-        crop = CART_CROP
+        crop = None if follow else CART_CROP
     renderer = check_choice("renderer", renderer, RENDERERS)
+    if follow and from_pixels and renderer != "gymnasium":
+        raise ValueError(
+            f"crop='follow_cart' with renderer={renderer!r} is not allowed: the window finds the cart in gymnasium's "
+            "rendered frame; use renderer='gymnasium', or crop='cart' with the fast renderer."
+        )
     if from_pixels and renderer == "fast":
         crop = check_crop(crop)  # RenderFrames' checks, before any env is built
     if seed is not None:
@@ -188,6 +197,8 @@ def make_cartpole_env(
             transforms.append(guard)
             transforms.append(RenderFrames(frame_size, crop=crop, in_keys=["observation"], out_keys=["pixels"]))
         else:
+            if follow:
+                transforms.append(FollowCartCrop(in_keys=["pixels"]))
             transforms.append(ResizeFrames(frame_size, crop=crop, in_keys=["pixels"]))
         if frames > 1:
             transforms.append(CatFrames(N=frames, dim=-3, in_keys=["pixels"]))
