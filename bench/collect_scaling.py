@@ -115,7 +115,8 @@ def main() -> None:
     for name, env_overrides, frames in (
         ("state", ["task=cartpole"], args.state_frames),
         ("pixels", ["task=cartpole", "env.from_pixels=true", "env.frame_size=64", "env.frames=2",
-                    f"env.renderer={args.renderer}"], args.pixel_frames),
+                    f"env.renderer={args.renderer}", *(["env.crop=null"] if args.renderer == "fast" else [])],
+                   args.pixel_frames),
     ):
         single_cfg, cfg = run_config(env_overrides, 1, frames), run_config(env_overrides, n, frames)
         policy = make_novice(single_cfg)

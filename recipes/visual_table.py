@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from compose import CONF
 from tables import Row, table_cli
-PIX = ("env.from_pixels=true", "encoder=state_aux")  # the deep-kernel encoder these rows were measured with
+PIX = ("env.from_pixels=true", "env.crop=null", "encoder=state_aux")  # the whole frame and the deep-kernel encoder these rows were measured with
 # Visual DevDAgger's collection: the expert drives (and labels) the first episode, and a uniform
 # random action replaces the executed one 20% of the time (DART-style), so the gate sees the
 # perturbed states that the noisy evaluation reaches. Without these the visual gate asked for

@@ -59,7 +59,7 @@ def test_env_previous_action_builds_a_novice_for_the_wider_frames():
 
     with pytest.raises(ValueError, match="env.previous_action"):
         EnvConfig.from_dict({"previous_action": "sometimes"})
-    cfg = compose("devdagger", ["env.from_pixels=true", "env.previous_action=true", "env.renderer=fast"])
+    cfg = compose("devdagger", ["env.from_pixels=true", "env.previous_action=true", "env.renderer=fast", "env.crop=null"])
     learner = make_learner(cfg["novice"], env=cfg["env"], encoder=cfg["encoder"], task=cfg["task"])
     assert isinstance(learner, StateEstimateLearner)
     assert isinstance(learner.mirror_inputs, mirror_action_planes) and learner.mirror_inputs.planes == 1
@@ -74,7 +74,7 @@ def test_env_previous_action_builds_a_novice_for_the_wider_frames():
 @pytest.mark.slow
 def test_a_visual_run_with_action_planes_trains_its_estimator_on_them(tmp_path):
     overrides = [
-        "protocol=paper", "env.from_pixels=true", "env.previous_action=true", "env.renderer=fast",
+        "protocol=paper", "env.from_pixels=true", "env.previous_action=true", "env.renderer=fast", "env.crop=null",
         "env.frame_size=32", "encoder.blocks=3", "encoder.estimator_steps=20", "collector.total_frames=60",
         "collector.refit_every=20", "gate=never", "gate.warmup_steps=10", "protocol.eval_episodes=1",
         "diagnostics.episodes=1", "progress=false", "logger=none", "evaluation.curve_points=[]",

@@ -76,3 +76,21 @@ def test_make_cartpole_env_follow_cart_and_its_refusals():
         FollowCartCrop(search_rows=(10, 5))
     with pytest.raises(ValueError, match="too short"):
         FollowCartCrop()._apply_transform(torch.zeros(100, 600, 3, dtype=torch.uint8))
+
+
+def test_the_recipes_take_the_tasks_window_unless_the_command_line_sets_one():
+    from builders import compose
+
+    from torchrl_devdagger.config import RecipeConfig
+
+    assert compose("devdagger", ["env.from_pixels=true"])["env"]["crop"] == "follow_cart"  # task/cartpole.yaml
+    assert compose("devdagger", ["env.from_pixels=true", "env.crop=null"])["env"]["crop"] is None
+    assert compose("bc", ["env.from_pixels=true", "env.crop=cart"])["env"]["crop"] == "cart"
+    assert compose("devdagger", ["task=pendulum_swingup", "env.from_pixels=true"])["env"]["crop"] is None
+    # the fast renderer cannot follow the cart: refused, naming both fields, unless the crop is set too
+    with pytest.raises(ValueError, match=r"env.crop=follow_cart with env.renderer=fast"):
+        RecipeConfig.from_dict(compose("devdagger", ["env.from_pixels=true", "env.renderer=fast"]))
+    RecipeConfig.from_dict(compose("devdagger", ["env.from_pixels=true", "env.renderer=fast", "env.crop=null"]))
+    RecipeConfig.from_dict(compose("devdagger", ["env.renderer=fast"]))  # from states the crop is not used
+    with pytest.raises(ValueError, match="task.pixel_crop"):
+        RecipeConfig.from_dict(compose("devdagger", ["task.pixel_crop=3"]))

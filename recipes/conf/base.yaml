@@ -11,6 +11,9 @@ defaults:
   - task: cartpole           # cartpole | continuous_cartpole | pendulum_swingup | mountain_car | lunar_lander | custom (after protocol and novice: a task picks its own)
   - _self_
 
+env:
+  crop: ${task.pixel_crop}   # the task's window for visual runs (cart-pole: follow_cart); env.crop=null: the whole frame
+
 hydra:
   run:
     dir: outputs/${hydra:job.config_name}/${now:%Y-%m-%d_%H-%M-%S}

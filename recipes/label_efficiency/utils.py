@@ -156,10 +156,11 @@ def total_frames(task: str, quick: bool) -> int:
 
 
 def task_overrides(task: str) -> tuple[str, ...]:
-    """The hydra overrides of a benchmark task (cart-pole: the paper protocol; ``*_pixels``: the pixel novice)."""
+    """The hydra overrides of a benchmark task (cart-pole: the paper protocol; ``*_pixels``: the pixel novice on the
+    whole frame, ``env.crop=null``, which its committed results were measured with)."""
     name = base_task(task)
     overrides = (f"task={name}", "protocol=paper") if name in ("cartpole", "continuous_cartpole") else (f"task={name}",)
-    return overrides + (("env.from_pixels=true",) if task in PIXEL_TASKS else ())
+    return overrides + (("env.from_pixels=true", "env.crop=null") if task in PIXEL_TASKS else ())
 
 
 def arm_overrides(arm: str, budget: int, frames: int, warmup_fraction: float) -> tuple[str, ...]:

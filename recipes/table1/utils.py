@@ -21,7 +21,7 @@ from jobs import Job, JobOutcome
 from torchrl_devdagger.evaluation import summarize
 from torchrl_devdagger.factories import eval_seeds
 
-PIX = ("env.from_pixels=true", "encoder=state_aux")  # the deep-kernel encoder these rows were measured with
+PIX = ("env.from_pixels=true", "env.crop=null", "encoder=state_aux")  # the whole frame and the deep-kernel encoder these rows were measured with
 # Visual DevDAgger: the expert drives (and labels) the first episode and a uniform random action
 # replaces the executed one 20% of the time (DART-style), see docs/visual.md.
 DEV = (*PIX, "gate.warmup_steps=100", "collector.random_action_prob=0.2")

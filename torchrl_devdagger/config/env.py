@@ -76,10 +76,11 @@ class EnvConfig(ConfigBase):
                 f"{name('crop')}={self.crop!r} is not allowed: null, 'cart', 'follow_cart' or [top, left, height, width]."
             )
         self.renderer = check_choice(name("renderer"), self.renderer, RENDERERS)
-        if self.crop == "follow_cart" and self.renderer != "gymnasium":
+        if self.from_pixels and self.crop == "follow_cart" and self.renderer != "gymnasium":
             raise ValueError(
                 f"{name('crop')}=follow_cart with {name('renderer')}={self.renderer} is not allowed: the window finds "
-                f"the cart in gymnasium's rendered frame. Set {name('renderer')}=gymnasium, or {name('crop')}=cart."
+                f"the cart in gymnasium's rendered frame. Set {name('renderer')}=gymnasium, or {name('crop')}=cart or null "
+                "(the whole frame)."
             )
         self.previous_action = check_bool(name("previous_action"), self.previous_action)
         if self.device is not None:

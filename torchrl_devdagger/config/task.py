@@ -80,6 +80,9 @@ class TaskConfig(ConfigBase):
         metric: ``return`` or ``balanced_duration`` (cart-pole; equal to its return): what tables report.
         success: ``null``, ``reached_goal`` (the episode terminated before its cap), or
             ``{return_at_least: <level>}``.
+        pixel_crop: the ``env.crop`` of the recipes' visual runs on this task unless the command line sets
+            ``env.crop`` (``recipes/conf/base.yaml`` reads it): cart-pole's is ``follow_cart``, the window that
+            follows the cart; ``null``: the whole frame.
 
     A task's yaml file (``recipes/conf/task/<name>.yaml``) also picks the task's protocol and novice presets
     (hydra defaults), which the command line's ``protocol=...`` and ``novice=...`` override.
@@ -95,6 +98,7 @@ class TaskConfig(ConfigBase):
     symmetry: Optional[str] = "cartpole"
     metric: str = "balanced_duration"
     success: Any = None
+    pixel_crop: Any = None
 
     def validate(self) -> None:
         name = self.label
@@ -115,6 +119,11 @@ class TaskConfig(ConfigBase):
             self.symmetry = check_choice(name("symmetry"), self.symmetry, SYMMETRIES)
         self.metric = check_choice(name("metric"), self.metric, METRICS)
         self.success = self._check_success(self.success)
+        if self.pixel_crop is not None and not isinstance(self.pixel_crop, (str, list, tuple)):
+            raise ValueError(
+                f"{name('pixel_crop')}={self.pixel_crop!r} is not allowed: null, a crop name (cart, follow_cart) or "
+                "[top, left, height, width] (checked as env.crop)."
+            )
 
     # ------------------------------------------------------------------ checks
     def _check_env(self, env: Any) -> dict[str, Any]:

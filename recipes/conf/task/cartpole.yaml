@@ -13,3 +13,4 @@ features: paper              # theta*100, theta_dot*10 (the paper's); state: all
 symmetry: cartpole           # odd: (-x, -u) is a valid label too (novice.mirror)
 metric: balanced_duration    # steps balanced (= the return: reward 1 a step)
 success: null
+pixel_crop: follow_cart      # env.crop of visual runs: a 200 x 200 window around the cart (docs/visual.md)
