@@ -50,6 +50,7 @@ def test_the_window_does_not_move_with_the_cart_but_shows_the_pole():
     windows = crop._apply_transform(frames)
     assert windows.shape == (3, 200, 200, 3) and windows.dtype == torch.uint8
     assert torch.equal(windows[0], windows[1]) and torch.equal(windows[1], windows[2])
+    assert torch.equal(crop._apply_transform(frames[1]), windows[1])  # one frame (a view of it) as in a batch
     tilted = crop._apply_transform(_render(0.0, theta=-0.05))
     assert (tilted.int() - windows[1].int()).abs().amax() > 100  # the pole's angle is in the window
     # the cart half out on the right (centre at column 587.5 of 600): its left edge where a whole cart's

@@ -106,6 +106,9 @@ class FollowCartCrop(ObservationTransform):
         flat = frame.reshape(-1, rows, columns, frame.shape[-1])
         left = (find_cart_columns(flat, self.search_rows, self.object_width).round() - self.width // 2).to(torch.long)
         band = flat[:, self.top : self.top + self.height]
+        if flat.shape[0] == 1 and 0 <= int(left[0]) <= columns - self.width:  # one frame, window inside: a view
+            start = int(left[0])
+            return band[:, :, start : start + self.width].reshape(*batch, self.height, self.width, frame.shape[-1])
         out = torch.full((flat.shape[0], self.height, self.width, flat.shape[-1]), 255, dtype=frame.dtype,
                          device=frame.device)
         for i, start in enumerate(left.tolist()):  # one frame per env: a short loop
