@@ -62,11 +62,17 @@ def test_the_window_does_not_move_with_the_cart_but_shows_the_pole():
 
 
 def test_make_cartpole_env_follow_cart_and_its_refusals():
+    from torchrl.envs import SerialEnv
+    from torchrl.envs.utils import check_env_specs
+
     env = make_cartpole_env(from_pixels=True, crop="follow_cart", max_steps=20, seed=0)
+    check_env_specs(env, seed=0)
     data = env.rollout(5)
     assert data["pixels"].shape == (5, 6, 64, 64) and env.observation_spec["pixels"].shape == (6, 64, 64)
-    assert env.observation_spec["pixels"].is_in(data["pixels"][0])
     env.close()
+    serial = SerialEnv(2, lambda: make_cartpole_env(from_pixels=True, crop="follow_cart", max_steps=20))
+    check_env_specs(serial, seed=0)  # in a SerialEnv, as the collectors batch envs
+    serial.close()
     with pytest.raises(ValueError, match="renderer='fast' is not allowed"):
         make_cartpole_env(from_pixels=True, crop="follow_cart", renderer="fast")
     with pytest.raises(ValueError, match=r"env.crop=follow_cart with env.renderer=fast"):
