@@ -101,3 +101,5 @@ def test_the_recipes_take_the_tasks_window_unless_the_command_line_sets_one():
     RecipeConfig.from_dict(compose("devdagger", ["env.renderer=fast"]))  # from states the crop is not used
     with pytest.raises(ValueError, match="task.pixel_crop"):
         RecipeConfig.from_dict(compose("devdagger", ["task.pixel_crop=3"]))
+    with pytest.raises(ValueError, match="task.pixel_crop=.follow. is not allowed"):
+        RecipeConfig.from_dict(compose("devdagger", ["task.pixel_crop=follow"]))

@@ -13,6 +13,7 @@ from typing import Any, ClassVar, List, Optional
 
 from torchrl_devdagger._validation import check_choice, check_int, check_positive
 from torchrl_devdagger.config._base import ConfigBase
+from torchrl_devdagger.config.env import CROP_NAMES
 
 __all__ = [
     "CARTPOLE_ENVS",
@@ -119,7 +120,7 @@ class TaskConfig(ConfigBase):
             self.symmetry = check_choice(name("symmetry"), self.symmetry, SYMMETRIES)
         self.metric = check_choice(name("metric"), self.metric, METRICS)
         self.success = self._check_success(self.success)
-        if self.pixel_crop is not None and not isinstance(self.pixel_crop, (str, list, tuple)):
+        if self.pixel_crop is not None and not (self.pixel_crop in CROP_NAMES or isinstance(self.pixel_crop, (list, tuple))):
             raise ValueError(
                 f"{name('pixel_crop')}={self.pixel_crop!r} is not allowed: null, a crop name (cart, follow_cart) or "
                 "[top, left, height, width] (checked as env.crop)."
