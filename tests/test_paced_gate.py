@@ -7,7 +7,8 @@ from tensordict import TensorDict
 
 from builders import recipe_cfg, run_recipe
 from torchrl_devdagger.config import RecipeConfig
-from torchrl_devdagger.dagger import DecisionGate, LabelBudgetGate, PacedGate, QuantileGate, UncertaintyGate, WarmupGate
+from torchrl_devdagger.dagger import (DecisionGate, LabelBudgetGate, PacedGate, QuantileGate, RandomGate, UncertaintyGate,
+                                      WarmupGate)
 from torchrl_devdagger.factories import make_gate
 
 
@@ -126,9 +127,33 @@ def test_a_paced_quantile_gate_spreads_a_burst_the_plain_quantile_spends_at_once
     assert sum(paced_q[450:]) >= 5, f"and labels are left for the rest of the run: {sum(paced_q[450:])}"
 
 
+def test_a_paced_random_gate_spends_the_budget_a_bernoulli_one_falls_short_of_and_reads_nothing_from_the_step():
+    # the label-efficiency benchmark's random arm: warm-up 2, rate (K - 2) / (steps - 2), capped at K = 8
+    counts = {True: [], False: []}
+    for seed in range(10):
+        for pace in (True, False):
+            gate = make_gate({"name": "random", "pace": pace, "rate": 6 / 998, "warmup_steps": 2}, seed=seed,
+                             label_budget=8, total_steps=1000)
+            counts[pace].append(sum(_run(gate, [0.1] * 1000)))
+    assert min(counts[False]) <= 5, f"a Bernoulli count falls short of the budget on some seeds: {counts[False]}"
+    assert min(counts[True]) >= 7 and max(counts[True]) == 8, f"paced: the budget, give or take one: {counts[True]}"
+    # the same draws whatever the novice's outputs: the states asked are chosen by chance alone
+    stds = torch.rand(1000, generator=torch.Generator().manual_seed(1)).tolist()
+    a = _run(PacedGate(RandomGate(rate=0.01, seed=3), budget=20, steps=1000), [0.1] * 1000)
+    b = _run(PacedGate(RandomGate(rate=0.01, seed=3), budget=20, steps=1000), stds)
+    assert a == b and 18 <= sum(a) <= 22
+    quarters = [sum(a[i:i + 250]) for i in range(0, 1000, 250)]
+    assert min(quarters) >= 3, f"spread over the run: {quarters}"
+    # the plain gate's rule and stream are unchanged by the score it now has
+    plain, scored = RandomGate(rate=0.3, seed=5), RandomGate(rate=0.3, seed=5)
+    assert _run(plain, [0.1] * 50) == (scored.log_ratio(TensorDict(batch_size=[50])) > 0).tolist()
+
+
 def test_pacing_is_refused_where_it_cannot_work_naming_the_field():
-    with pytest.raises(ValueError, match="gate.pace=true is not allowed with gate.name='random'"):
-        RecipeConfig.from_dict({"gate": {"name": "random", "pace": True}})
+    with pytest.raises(ValueError, match="gate.pace=true is not allowed with gate.name='beta_mixture'"):
+        RecipeConfig.from_dict({"gate": {"name": "beta_mixture", "pace": True}})
+    with pytest.raises(ValueError, match=r"gate.rate=0 with gate.pace=true is not allowed.*\(0, 1\]"):
+        RecipeConfig.from_dict({"gate": {"name": "random", "pace": True, "rate": 0.0}})
     with pytest.raises(ValueError, match="collector.label_budget"):
         make_gate({"name": "uncertainty", "pace": True})
     with pytest.raises(ValueError, match="gate.pace_slack"):

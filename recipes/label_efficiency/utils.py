@@ -29,6 +29,9 @@ ARMS = {
     # the same, paced on log(sigma / margin): within the pacing's reach where log P(wrong) is far below it
     "decision_paced_margin": ("devdagger", ("gate=decision", "gate.pace=true", "gate.units=margin")),
     "random": ("devdagger", ("gate=random",)),
+    # the same control at the budget's count: its Bernoulli rate paced to the schedule, so it ends at K (give or take
+    # one) where `random` can end below it; every arm's area is also given against it when it runs
+    "random_paced": ("devdagger", ("gate=random", "gate.pace=true")),
     "quantile": ("devdagger", ("gate=quantile",)),
     # the GP's std over its running quantile, paced: a score without the scale that a collapsed outputscale takes away
     "quantile_paced": ("devdagger", ("gate=quantile", "gate.pace=true")),
@@ -42,9 +45,9 @@ ARMS = {
     "bc": ("bc", ()),
     "dagger": ("dagger", ()),
 }
-GATED = ("uncertainty", "decision", "uncertainty_paced", "decision_paced", "decision_paced_margin", "random", "quantile",
+GATED = ("uncertainty", "decision", "uncertainty_paced", "decision_paced", "decision_paced_margin", "random", "random_paced", "quantile",
          "quantile_paced", "ensemble", "ensemble_random", "ensemble_paced", "oracle_paced")
-RATED = ("random", "quantile", "quantile_paced", "ensemble", "ensemble_random", "ensemble_paced")
+RATED = ("random", "random_paced", "quantile", "quantile_paced", "ensemble", "ensemble_random", "ensemble_paced")
 #: arm -> the random gate with the same novice, its paired control beside ``random`` (the GP novice's)
 SAME_NOVICE_RANDOM = {"ensemble": "ensemble_random", "ensemble_paced": "ensemble_random"}
 #: the calibration report's capture@k figures carried into the table (GP novices only; None for the others)
@@ -355,7 +358,8 @@ def summarize(rows: Sequence[Mapping[str, Any]], cfg: Mapping[str, Any]) -> dict
                 "labels_to_target": labels_to_reach([b for b in budgets if b in cells], means, cfg["target"]) if means else None,
             }
         for arm in task_arms(cfg, task):
-            for field, control in (("area_vs_random", "random"), ("area_vs_same_novice", SAME_NOVICE_RANDOM.get(arm))):
+            for field, control in (("area_vs_random", "random"), ("area_vs_same_novice", SAME_NOVICE_RANDOM.get(arm)),
+                                   ("area_vs_random_paced", "random_paced" if "random_paced" in per else None)):
                 if arm == control or control is None:
                     continue
                 versus = paired_difference(seed_areas.get(arm, {}), seed_areas.get(control, {}))
@@ -403,19 +407,22 @@ def format_markdown(summary: Mapping[str, Any], cfg: Mapping[str, Any], header: 
     lines = [header, ""]
     for task, per in summary.items():
         budgets = cfg["budgets"][task]
+        paced = "random_paced" in per  # the control at the budget's count: a column against it
         lines += [f"## {task}", "", "Normalized score (mean over seeds +- 95% interval) at each label budget; labels used "
                   "in parentheses; area: mean score over log2(labels); vs random: paired area difference [bootstrap 95%].", "",
                   "| arm | " + " | ".join(f"K={b}" for b in budgets) + f" | area | labels to {cfg['target']:g} | vs random "
-                  "| vs random, same novice |",
-                  "|---|" + "---|" * (len(budgets) + 4)]
+                  "| vs random, same novice |" + (" vs random_paced |" if paced else ""),
+                  "|---|" + "---|" * (len(budgets) + 4 + paced)]
         for arm, s in per.items():
             cells = [f"{_f(s['budgets'][b]['score'])} +- {_f(s['budgets'][b]['ci95'])} ({s['budgets'][b]['labels']:.0f})"
                      if b in s["budgets"] else "-" for b in budgets]
             vs = "(reference)" if arm == "random" else _versus(s.get("area_vs_random"))
             same = _versus(s.get("area_vs_same_novice")) if arm in SAME_NOVICE_RANDOM else "-"
             reach = s["labels_to_target"]
+            versus_paced = "(reference)" if arm == "random_paced" else _versus(s.get("area_vs_random_paced"))
             lines.append(f"| {arm} | " + " | ".join(cells) + f" | {_f(s['area'], 3)} | "
-                         f"{'not reached' if reach is None else f'{reach:.0f}'} | {vs} | {same} |")
+                         f"{'not reached' if reach is None else f'{reach:.0f}'} | {vs} | {same} |"
+                         + (f" {versus_paced} |" if paced else ""))
         lines += ["", "capture@20 on held-out states (the share of the final novice's mistake cost in the 20% of states of "
                   "highest score; chance 0.20): the gate's std / the decision score, mean over seeds (GP novices only).", "",
                   "| arm | " + " | ".join(f"K={b}" for b in budgets) + " |", "|---|" + "---|" * len(budgets)]

@@ -34,7 +34,7 @@ HELDOUT_STD_KEYS = {"predictive": "heldout_std", "latent": "latent_heldout_std"}
 #: Gates with a std and a threshold, which a fleet budget can rank by.
 FLEET_GATES = ("uncertainty", "quantile")
 #: Gates whose threshold a label budget can pace (``gate.pace``).
-PACED_GATES = ("uncertainty", "decision", "quantile", "oracle")
+PACED_GATES = ("uncertainty", "decision", "quantile", "oracle", "random")
 MAX_GATE_WINDOW = 1_000_000  # the quantile gate's history is allocated in full
 
 
@@ -79,8 +79,7 @@ class GateConfig(ConfigBase):
         if self.pace and self.name not in PACED_GATES:
             raise ValueError(
                 f"gate.pace=true is not allowed with gate.name={self.name!r}: pacing scales a gate's threshold, which "
-                f"only the {', '.join(PACED_GATES)} gates have (gate=random spends a budget through gate.rate); set "
-                "gate.pace=false."
+                f"only the {', '.join(PACED_GATES)} gates have; set gate.pace=false."
             )
         if self.pace and self.fleet_budget is not None:
             raise ValueError("gate.pace=true with gate.fleet_budget is not supported: set one of them (gate.pace=false "
@@ -175,7 +174,8 @@ class RandomGateConfig(GateConfig):
     """Control: query (and let the expert act) at random.
 
     Attributes:
-        rate: query probability per step, in [0, 1] (set it to another gate's measured rate to compare).
+        rate: query probability per step, in [0, 1] (set it to another gate's measured rate to compare); with
+            ``pace=true`` the pacing's starting rate, in (0, 1], and the label budget is spent on its schedule.
     """
 
     name: str = "random"
@@ -184,6 +184,10 @@ class RandomGateConfig(GateConfig):
     def validate(self) -> None:
         super().validate()
         self.rate = check_probability(self.label("rate"), self.rate)
+        if self.pace and self.rate == 0:
+            raise ValueError("gate.rate=0 with gate.pace=true is not allowed: the paced random gate moves its rate "
+                             "to the budget's schedule from a start > 0; set gate.rate in (0, 1] (e.g. the budget "
+                             "over the steps).")
 
 
 @dataclasses.dataclass

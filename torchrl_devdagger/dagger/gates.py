@@ -341,7 +341,21 @@ class BetaMixtureGate(_RandomGate):
 class RandomGate(_RandomGate):
     """Control: query (and let the expert act) at random with probability ``rate``.
 
-    Set ``rate`` to DevDAgger's measured query rate to ask whether uncertainty beats chance.
+    Set ``rate`` to DevDAgger's measured query rate to ask whether uncertainty beats chance. A Bernoulli count can
+    end below a label budget (``rate * steps`` is its mean); wrapped in a
+    :class:`~torchrl_devdagger.dagger.PacedGate` (``gate=random gate.pace=true``) the gate spends the budget on
+    the schedule, at states chosen by its uniform draw alone: the control at exactly another gate's label count.
+    Its score over its threshold is ``log(rate / u)``, ``u ~ U(0, 1)`` per step (:meth:`log_ratio_and_threshold`),
+    so the plain rule is unchanged and the pacing moves the rate; ``rate`` must then be > 0.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from torchrl_devdagger.dagger import PacedGate
+        >>> gate = PacedGate(RandomGate(rate=0.05, seed=0), budget=10, steps=1000)
+        >>> td = TensorDict(batch_size=[1])
+        >>> n = sum(int(gate.decide(td).query) for _ in range(1000))
+        >>> 9 <= n <= 11  # the budget, on its schedule (the plain gate asks 50 +- 7)
+        True
     """
 
     def __init__(self, rate: float, seed: int | None = None):
@@ -351,6 +365,18 @@ class RandomGate(_RandomGate):
     def decide(self, tensordict: TensorDictBase) -> GateDecision:
         query = self._uniform(tensordict) < self.rate
         return GateDecision(query, query, self._no_threshold(tensordict))
+
+    def log_ratio_and_threshold(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(log(rate / u), nan)`` per env, ``u`` the draw :meth:`decide` would compare with ``rate`` (``> 0``:
+        the plain rule queries): a score that reads nothing from the step, for
+        :class:`~torchrl_devdagger.dagger.PacedGate`; the threshold reported is ``nan`` as :meth:`decide`'s."""
+        u = self._uniform(tensordict).double()
+        return math.log(self.rate) - u.log() if self.rate > 0 else torch.full_like(u, -math.inf), \
+            self._no_threshold(tensordict)
+
+    def log_ratio(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """:meth:`log_ratio_and_threshold`'s score (a fresh draw)."""
+        return self.log_ratio_and_threshold(tensordict)[0]
 
 
 class QuantileGate(Gate):
