@@ -146,6 +146,28 @@ def test_the_paired_difference_against_random_is_signed_and_has_an_interval():
     assert "| random |" in text and "(reference)" in text and "K=8" in text
 
 
+def test_every_arm_is_also_compared_with_the_paced_random_control_when_it_runs(tmp_path):
+    cfg = {**BASE, "arms": ["uncertainty", "random", "random_paced"]}
+    rows = _rows("uncertainty", {2: [0.6, 0.7, 0.8], 4: [0.9, 1.0, 0.95], 8: [1.0, 1.0, 1.0]})
+    rows += _rows("random", {2: [0.2, 0.3, 0.1], 4: [0.5, 0.6, 0.4], 8: [0.9, 1.0, 0.8]})
+    rows += _rows("random_paced", {2: [0.7, 0.8, 0.9], 4: [1.0, 1.0, 1.0], 8: [1.0, 1.0, 1.0]})
+    summary = le.summarize(rows, cfg)["cartpole"]
+    assert summary["uncertainty"]["area_vs_random"]["mean"] > 0 > summary["uncertainty"]["area_vs_random_paced"]["mean"]
+    assert summary["random"]["area_vs_random_paced"]["mean"] < 0 and "area_vs_random_paced" not in summary["random_paced"]
+    text = le.format_markdown({"cartpole": summary}, cfg, "# header")
+    header = next(line for line in text.splitlines() if line.startswith("| arm |"))
+    assert header.endswith("| vs random_paced |") and text.count("(reference)") == 2
+    row = next(line for line in text.splitlines() if line.startswith("| random_paced |"))
+    assert row.count("|") == header.count("|")
+    # without the arm, the table keeps its columns
+    plain = le.format_markdown({"cartpole": le.summarize(rows[:18], {**BASE, "arms": ["uncertainty", "random"]})["cartpole"]},
+                               cfg, "# header")
+    assert "vs random_paced" not in plain
+    jobs = le.make_jobs(le.check_config({**BASE, "arms": ["random", "random_paced"], "out": str(tmp_path)}))
+    paced = next(j for j in jobs if "/random_paced/" in j.key)
+    assert "gate.pace=true" in paced.overrides and any(o.startswith("gate.rate=") for o in paced.overrides)
+
+
 def test_the_run_time_of_each_task_is_summed_from_its_runs():
     rows = [{"task": "cartpole", "run_seconds": 30.0}, {"task": "cartpole", "run_seconds": 90.0},
             {"task": "mountain_car", "run_seconds": None}, {"task": "mountain_car", "run_seconds": 60.0}]
