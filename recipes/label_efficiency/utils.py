@@ -45,8 +45,8 @@ ARMS = {
     "bc": ("bc", ()),
     "dagger": ("dagger", ()),
 }
-GATED = ("uncertainty", "decision", "uncertainty_paced", "decision_paced", "decision_paced_margin", "random", "random_paced", "quantile",
-         "quantile_paced", "ensemble", "ensemble_random", "ensemble_paced", "oracle_paced")
+GATED = ("uncertainty", "decision", "uncertainty_paced", "decision_paced", "decision_paced_margin", "random", "random_paced",
+         "quantile", "quantile_paced", "ensemble", "ensemble_random", "ensemble_paced", "oracle_paced")
 RATED = ("random", "random_paced", "quantile", "quantile_paced", "ensemble", "ensemble_random", "ensemble_paced")
 #: arm -> the random gate with the same novice, its paired control beside ``random`` (the GP novice's)
 SAME_NOVICE_RANDOM = {"ensemble": "ensemble_random", "ensemble_paced": "ensemble_random"}

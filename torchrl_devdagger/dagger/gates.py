@@ -371,8 +371,8 @@ class RandomGate(_RandomGate):
         the plain rule queries): a score that reads nothing from the step, for
         :class:`~torchrl_devdagger.dagger.PacedGate`; the threshold reported is ``nan`` as :meth:`decide`'s."""
         u = self._uniform(tensordict).double()
-        return math.log(self.rate) - u.log() if self.rate > 0 else torch.full_like(u, -math.inf), \
-            self._no_threshold(tensordict)
+        score = math.log(self.rate) - u.log() if self.rate > 0 else torch.full_like(u, -math.inf)
+        return score, self._no_threshold(tensordict)
 
     def log_ratio(self, tensordict: TensorDictBase) -> torch.Tensor:
         """:meth:`log_ratio_and_threshold`'s score (a fresh draw)."""
