@@ -122,7 +122,7 @@ class TaskConfig(ConfigBase):
         self.success = self._check_success(self.success)
         if self.pixel_crop is not None and not (self.pixel_crop in CROP_NAMES or isinstance(self.pixel_crop, (list, tuple))):
             raise ValueError(
-                f"{name('pixel_crop')}={self.pixel_crop!r} is not allowed: null, a crop name (cart, follow_cart) or "
+                f"{name('pixel_crop')}={self.pixel_crop!r} is not allowed: null, a crop name ({', '.join(CROP_NAMES)}) or "
                 "[top, left, height, width] (checked as env.crop)."
             )
 
