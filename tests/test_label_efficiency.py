@@ -168,6 +168,24 @@ def test_every_arm_is_also_compared_with_the_paced_random_control_when_it_runs(t
     assert "gate.pace=true" in paced.overrides and any(o.startswith("gate.rate=") for o in paced.overrides)
 
 
+def test_the_committed_config_runs_the_paced_random_control_on_every_state_task(tmp_path):
+    import yaml  # omegaconf's dependency
+
+    cfg = yaml.safe_load((REPO / "recipes" / "label_efficiency" / "config.yaml").read_text())
+    cfg.pop("hydra")
+    checked = le.check_config({**cfg, "out": str(tmp_path)})
+    assert set(checked["tasks"]) >= {"cartpole", "mountain_car", "cartpole_pixels"}
+    for task in checked["tasks"]:
+        arms = le.task_arms(checked, task)
+        assert "random" in arms and set(arms) <= set(le.ARMS), (task, arms)
+        # a pixel cell is minutes: the pixels keep their four arms, the state tasks spend the budget's count too
+        assert ("random_paced" in arms) == (task not in le.PIXEL_TASKS), (task, arms)
+    jobs = le.make_jobs(checked)
+    expected = sum(len(le.task_arms(checked, t)) * len(checked["budgets"][t]) * checked["seeds"] for t in checked["tasks"])
+    assert len(jobs) == expected == 1160  # README.md and docs/label_efficiency give this count
+    assert sum("/random_paced/" in j.key for j in jobs) == 90
+
+
 def test_the_run_time_of_each_task_is_summed_from_its_runs():
     rows = [{"task": "cartpole", "run_seconds": 30.0}, {"task": "cartpole", "run_seconds": 90.0},
             {"task": "mountain_car", "run_seconds": None}, {"task": "mountain_car", "run_seconds": 60.0}]

@@ -4,7 +4,7 @@
 #   python recipes/label_efficiency/label_efficiency.py tasks=[cartpole] seeds=3
 #   python recipes/label_efficiency/label_efficiency.py quick=true out=outputs/label_efficiency_quick   # smoke run
 tasks: [cartpole, pendulum_swingup, mountain_car, lunar_lander, cartpole_pixels]   # task configs (recipes/conf/task), or cartpole_pixels (the visual novice); cart-pole runs the paper protocol
-arms: [uncertainty, decision, uncertainty_paced, decision_paced, random, quantile, ensemble, ensemble_random, ensemble_paced, bc, dagger]   # utils.ARMS
+arms: [uncertainty, decision, uncertainty_paced, decision_paced, random, random_paced, quantile, ensemble, ensemble_random, ensemble_paced, bc, dagger]   # utils.ARMS; random_paced: the random control at the budget's count
 arms_by_task:              # a task's own arms instead of `arms` (each list holds random)
   cartpole_pixels: [uncertainty, uncertainty_paced, decision_paced, random]   # a pixel cell is a visual DevDAgger run, minutes each
 budgets:                   # expert labels per run, per task: from far below the expert to at it
