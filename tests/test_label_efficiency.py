@@ -146,6 +146,16 @@ def test_the_paired_difference_against_random_is_signed_and_has_an_interval():
     assert "| random |" in text and "(reference)" in text and "K=8" in text
 
 
+def test_the_paired_interval_does_not_depend_on_the_order_the_rows_came_in():
+    areas = {5: 0.9, 6: 0.2, 7: 0.7, 8: 1.0, 9: 0.4}
+    reference = {s: 0.5 for s in areas}
+    shuffled = {s: areas[s] for s in (8, 6, 9, 5, 7)}
+    first, second = le.paired_difference(areas, reference), le.paired_difference(shuffled, reference)
+    assert first == second and first["ci95"][0] < first["mean"] < first["ci95"][1]
+    # the bootstrap draws by position: with the rows in another order an unsorted pairing gives another interval
+    assert le.bootstrap_ci([areas[s] - 0.5 for s in shuffled]) != tuple(first["ci95"])
+
+
 def test_every_arm_is_also_compared_with_the_paced_random_control_when_it_runs(tmp_path):
     cfg = {**BASE, "arms": ["uncertainty", "random", "random_paced"]}
     rows = _rows("uncertainty", {2: [0.6, 0.7, 0.8], 4: [0.9, 1.0, 0.95], 8: [1.0, 1.0, 1.0]})

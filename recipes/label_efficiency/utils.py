@@ -317,8 +317,9 @@ def bootstrap_ci(values: Sequence[float], draws: int = 4000, seed: int = 0) -> t
 
 def paired_difference(areas: Mapping[int, float], reference: Mapping[int, float]) -> dict[str, Any] | None:
     """The mean per-seed difference ``areas - reference`` over the seeds both have, with its bootstrap 95%
-    interval; None if they share no seed."""
-    paired = [areas[s] - reference[s] for s in areas if s in reference]
+    interval (the seeds in order, so the interval does not depend on the order the rows came in); None if they
+    share no seed."""
+    paired = [areas[s] - reference[s] for s in sorted(areas) if s in reference]
     if not paired:
         return None
     low, high = bootstrap_ci(paired)
