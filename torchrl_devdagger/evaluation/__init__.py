@@ -33,6 +33,7 @@ from torchrl_devdagger.evaluation.plots import (
 from torchrl_devdagger.evaluation.protocols import PROTOCOLS, Protocol, get_protocol
 from torchrl_devdagger.evaluation.rollouts import EvalStats, evaluate_policy, mean_ci95, summarize
 from torchrl_devdagger.evaluation.run_figures import plot_learning_curve, plot_query_timeline
+from torchrl_devdagger.evaluation.score_ceiling import plot_score_ceiling, previous_rows, score_ceiling
 
 __all__ = [
     "BaselineCache",
@@ -60,10 +61,13 @@ __all__ = [
     "plot_learning_curves",
     "plot_query_rates",
     "plot_query_timeline",
+    "plot_score_ceiling",
     "plot_uncertainty_map",
+    "previous_rows",
     "project_2d",
     "rankdata",
     "scaled_state_features",
+    "score_ceiling",
     "spearman",
     "success_reached_goal",
     "success_return_at_least",
