@@ -161,7 +161,8 @@ def plot_score_ceiling(runs: Mapping[str, Mapping[str, Any]], path: str | Path, 
     Args:
         runs: run name -> ``{"points": score_ceiling(...)'s list, "label_free": {score name: {"spearman": s,
             "capture": c}}, "labels": the run's expert labels (optional)}``. The learned score is drawn from the
-            ``"error"`` target on the left and the ``"cost"`` target on the right (each figure's best).
+            ``"error"`` target on the left and the ``"cost"`` target on the right (each figure's best), the other
+            target's mean dashed: one score fitted to one target, judged by the other figure.
         path: the PNG to write.
         target: the line drawn at the targets (the visual issue's 0.4).
         k: the capture fraction (for the label and the chance line).
@@ -178,21 +179,25 @@ def plot_score_ceiling(runs: Mapping[str, Mapping[str, Any]], path: str | Path, 
     labels = [float(r["labels"]) for r in runs.values() if r.get("labels")]
     at = sum(labels) / len(labels) if labels else 1.0
     for ax, (figure, trained_on, ylabel) in zip(axes[0], panels):
-        curves = []
-        for run in runs.values():
-            pts = [p for p in run["points"] if p["target"] == trained_on]
-            curves.append(([p["labelled"] for p in pts], [p[figure] for p in pts]))
-            ax.plot(*curves[-1], color="C0", alpha=0.25, linewidth=1)
-        xs = [sum(c[0][i] for c in curves) / len(curves) for i in range(len(curves[0][0]))]
-        ys = [_mean([c[1][i] for c in curves]) for i in range(len(curves[0][0]))]
-        ax.plot(xs, ys, color="C0", marker="o", linewidth=2, label=f"learned from labels (fit to {trained_on}), mean of {len(runs)}")
+        for fit in (trained_on, *(t for t in CEILING_TARGETS if t != trained_on)):
+            curves = []
+            for run in runs.values():
+                pts = [p for p in run["points"] if p["target"] == fit]
+                curves.append(([p["labelled"] for p in pts], [p[figure] for p in pts]))
+                if fit == trained_on:
+                    ax.plot(*curves[-1], color="C0", alpha=0.25, linewidth=1)
+            xs = [sum(c[0][i] for c in curves) / len(curves) for i in range(len(curves[0][0]))]
+            ys = [_mean([c[1][i] for c in curves]) for i in range(len(curves[0][0]))]
+            ax.plot(xs, ys, color="C0", marker="o", linewidth=2 if fit == trained_on else 1.2,
+                    linestyle="-" if fit == trained_on else "--",
+                    label=f"learned from labels, fit to {fit}: mean of {len(runs)}" + (" (runs faint)" if fit == trained_on else ""))
         names = list(next(iter(runs.values())).get("label_free", {}))
         for j, score in enumerate(names):
             values = [r["label_free"][score][figure] for r in runs.values() if score in r.get("label_free", {})]
             values = [v for v in values if math.isfinite(v)]
             if values:
                 mean = sum(values) / len(values)
-                ax.errorbar([at], [mean], yerr=[[max(mean - min(values), 0.0)], [max(max(values) - mean, 0.0)]], fmt=markers[j % len(markers)],
+                ax.errorbar([at * 1.1 ** j], [mean], yerr=[[max(mean - min(values), 0.0)], [max(max(values) - mean, 0.0)]], fmt=markers[j % len(markers)],
                             color=f"C{j + 1}", capsize=3, label=f"{score} (label-free), mean and range", zorder=3)
         ax.axhline(target, color="k", linestyle="--", linewidth=1, label=f"target {target}")
         if figure == "capture":
