@@ -9,7 +9,7 @@ from training, evaluation and the diagnostics), predicts with the saved novice, 
 - the label-free scores a gate can use: the std it reads, P(wrong action) (the decision gate's score) and,
   for a sign action, the margin ``-|loc|``;
 - a score learned from the expert's labels on ``n`` rows of the other episodes
-  (:func:`~torchrl_devdagger.evaluation.score_ceiling.score_ceiling`), reading what the novice's input shows
+  (:func:`~torchrl_devdagger.evaluation.learned_ceiling.score_ceiling`), reading what the novice's input shows
   and the novice's mean. ``--inputs previous_state`` (the default from pixels on cart-pole): the state one
   step earlier, which is what two stacked frames of an explicit-Euler cart-pole show (both steps' positions);
   ``state``: the state now (a state novice's input).
@@ -37,7 +37,7 @@ from torchrl_devdagger.config import RecipeConfig
 from torchrl_devdagger.dagger import mistake_costs, wrong_action_probability
 from torchrl_devdagger.evaluation import collect_heldout_states, spearman
 from torchrl_devdagger.evaluation.calibration import capture_at
-from torchrl_devdagger.evaluation.score_ceiling import plot_score_ceiling, previous_rows, score_ceiling
+from torchrl_devdagger.evaluation.learned_ceiling import plot_score_ceiling, previous_rows, score_ceiling
 from torchrl_devdagger.factories import eval_seeds, make_expert, make_task_env, probe
 from torchrl_devdagger.modules import GPPolicy
 

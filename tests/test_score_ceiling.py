@@ -1,4 +1,4 @@
-"""The learned ceiling of a gate's score (torchrl_devdagger.evaluation.score_ceiling) and its script."""
+"""The learned ceiling of a gate's score (torchrl_devdagger.evaluation.learned_ceiling) and its script."""
 from __future__ import annotations
 
 import json
@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from builders import recipe_cfg, run_recipe  # noqa: F401  (puts recipes/ on the path)
-from torchrl_devdagger.evaluation.score_ceiling import plot_score_ceiling, previous_rows, score_ceiling
+from torchrl_devdagger.evaluation.learned_ceiling import plot_score_ceiling, previous_rows, score_ceiling
 
 
 def test_previous_rows_moves_each_episode_one_step_and_repeats_its_first_row():
@@ -76,6 +76,7 @@ def test_the_figure_draws_the_learned_curve_and_the_label_free_scores(tmp_path):
         plot_score_ceiling({}, tmp_path / "none.png")
 
 
+@pytest.mark.slow
 def test_the_script_measures_a_finished_run_and_refuses_a_folder_without_one(tmp_path):
     import score_ceiling as script
 

@@ -33,7 +33,7 @@ from torchrl_devdagger.evaluation.plots import (
 from torchrl_devdagger.evaluation.protocols import PROTOCOLS, Protocol, get_protocol
 from torchrl_devdagger.evaluation.rollouts import EvalStats, evaluate_policy, mean_ci95, summarize
 from torchrl_devdagger.evaluation.run_figures import plot_learning_curve, plot_query_timeline
-from torchrl_devdagger.evaluation.score_ceiling import plot_score_ceiling, previous_rows, score_ceiling
+from torchrl_devdagger.evaluation.learned_ceiling import plot_score_ceiling, previous_rows, score_ceiling
 
 __all__ = [
     "BaselineCache",
