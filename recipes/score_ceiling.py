@@ -37,6 +37,7 @@ from torchrl_devdagger.config import RecipeConfig
 from torchrl_devdagger.dagger import mistake_costs, wrong_action_probability
 from torchrl_devdagger.evaluation import collect_heldout_states, spearman
 from torchrl_devdagger.evaluation.calibration import capture_at
+from torchrl_devdagger.evaluation.diagnostics import labelling_expert
 from torchrl_devdagger.evaluation.learned_ceiling import plot_score_ceiling, previous_rows, score_ceiling
 from torchrl_devdagger.factories import eval_seeds, make_expert, make_task_env, probe
 from torchrl_devdagger.modules import GPPolicy
@@ -61,17 +62,16 @@ def parse_sizes(text: str) -> list[int | None]:
     return sizes
 
 
-def heldout_rows(cfg: RecipeConfig, episodes: int):
-    """The run's held-out episodes, labelled by its expert at every step."""
+def heldout_rows(cfg: RecipeConfig, episodes: int, state_key: str):
+    """The run's held-out episodes, labelled by its expert at every step (as the calibration diagnostics label them)."""
     interface = probe(cfg.task, cfg.env)
-    if interface.expert_key != "expert_action":
+    if interface.expert_key != "expert_action" and interface.num_actions is not None:
         raise SystemExit(f"task {cfg.task.name!r}: its expert writes only a discrete action, no label to measure errors against.")
     seeds = eval_seeds(cfg.seed, episodes, offset=SCORE_CEILING_SEED_OFFSET)
-    state_key = "observation"
     held = collect_heldout_states(
         lambda s: make_task_env(cfg.task, cfg.env, max_steps=cfg.protocol.max_steps, seed=s), seeds, cfg.protocol.max_steps,
-        expert=make_expert(cfg.expert, cfg.task), behaviour_random_prob=cfg.diagnostics.random_action_prob,
-        observation_key=state_key,
+        expert=labelling_expert(make_expert(cfg.expert, cfg.task), interface.expert_key),
+        behaviour_random_prob=cfg.diagnostics.random_action_prob, observation_key=state_key,
     )
     return held, interface
 
@@ -84,7 +84,8 @@ def measure(run_dir: Path, episodes: int, test_episodes: int, sizes, inputs: str
     results = json.loads((run_dir / "results.json").read_text())
     cfg = RecipeConfig.from_dict(results["config"])
     inputs = inputs or ("previous_state" if cfg.env.from_pixels and cfg.task.is_cartpole else "state")
-    held, interface = heldout_rows(cfg, episodes)
+    state_key = "observation" if cfg.input_key == "pixels" else cfg.input_key  # the ground-truth state
+    held, interface = heldout_rows(cfg, episodes, state_key)
     gp = GPPolicy.load(run_dir / "novice.pt")  # weights only: torch.load(weights_only=True)
     with torch.no_grad():
         loc, scale, latent = gp.predict(held.get(cfg.input_key))
@@ -96,7 +97,7 @@ def measure(run_dir: Path, episodes: int, test_episodes: int, sizes, inputs: str
     episode = held.get("episode").reshape(-1)
     last = torch.unique(episode)[-test_episodes:]
     test = torch.isin(episode, last)
-    state = held.get("observation").to(torch.float64)
+    state = held.get(state_key).to(torch.float64).reshape(episode.shape[0], -1)
     seen = previous_rows(state, episode) if inputs == "previous_state" else state
     label_free = {"the gate's std": std.amax(-1), "P(wrong action)": wrong_action_probability(loc, std, interface.action_mapping).reshape(-1)}
     if interface.action_mapping == "discrete":

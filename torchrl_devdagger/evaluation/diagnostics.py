@@ -14,7 +14,7 @@ from torchrl_devdagger.evaluation.heldout import collect_heldout_states
 from torchrl_devdagger.evaluation.plots import plot_calibration, plot_latent_space, plot_uncertainty_map
 from torchrl_devdagger.factories import CALIBRATION_SEED_OFFSET, eval_seeds, make_expert, make_task_env, probe
 
-__all__ = ["run_diagnostics"]
+__all__ = ["labelling_expert", "run_diagnostics"]
 
 
 def run_diagnostics(cfg: RecipeConfig, learner, dataset, run_dir: str | Path, interface=None,
@@ -47,7 +47,7 @@ def run_diagnostics(cfg: RecipeConfig, learner, dataset, run_dir: str | Path, in
     def collect():
         return collect_heldout_states(
             lambda s: make_task_env(cfg.task, cfg.env, max_steps=cfg.protocol.max_steps, seed=s), seeds,
-            cfg.protocol.max_steps, expert=_labelling(make_expert(cfg.expert, cfg.task), interface.expert_key),
+            cfg.protocol.max_steps, expert=labelling_expert(make_expert(cfg.expert, cfg.task), interface.expert_key),
             behaviour_random_prob=diag.random_action_prob, observation_key=state_key,
         )
 
@@ -102,7 +102,7 @@ def run_diagnostics(cfg: RecipeConfig, learner, dataset, run_dir: str | Path, in
     return report
 
 
-def _labelling(expert, key: str):
+def labelling_expert(expert, key: str):
     """``expert``, writing its label under ``"expert_action"`` (a continuous ``"action"`` of an actor-style expert)."""
     if key == "expert_action":
         return expert
