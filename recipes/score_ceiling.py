@@ -166,7 +166,8 @@ def main(argv: list[str] | None = None) -> None:
     for name, figures in report["summary"].items():
         text = "  ".join(f"{f} {v['mean']:+.3f} [{v['min']:+.3f}, {v['max']:+.3f}]" for f, v in figures.items() if v)
         print(f"  {name:60s} {text}")
-    plot_score_ceiling({f"seed {r['seed']}": r for r in runs}, args.out / "score_ceiling.png",
+    plot_score_ceiling({r["run"]: r for r in runs},  # keyed by folder: two runs may share a seed
+                       args.out / "score_ceiling.png",
                        title=f"What a score could reach: {len(runs)} runs, {args.test_episodes} test episodes each")
     print(f"wrote {args.out / 'score_ceiling.json'} and {args.out / 'score_ceiling.png'}")
 

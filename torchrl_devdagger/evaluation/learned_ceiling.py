@@ -193,10 +193,10 @@ def plot_score_ceiling(runs: Mapping[str, Mapping[str, Any]], path: str | Path, 
                     label=f"learned from labels, fit to {fit}: mean of {len(runs)}" + (" (runs faint)" if fit == trained_on else ""))
         names = list(next(iter(runs.values())).get("label_free", {}))
         for j, score in enumerate(names):
-            values = [r["label_free"][score][figure] for r in runs.values() if score in r.get("label_free", {})]
-            values = [v for v in values if math.isfinite(v)]
+            values = [v for r in runs.values() if score in r.get("label_free", {})
+                      if math.isfinite(v := r["label_free"][score][figure])]
             if values:
-                mean = sum(values) / len(values)
+                mean = _mean(values)
                 ax.errorbar([at * 1.1 ** j], [mean], yerr=[[max(mean - min(values), 0.0)], [max(max(values) - mean, 0.0)]], fmt=markers[j % len(markers)],
                             color=f"C{j + 1}", capsize=3, label=f"{score} (label-free), mean and range", zorder=3)
         ax.axhline(target, color="k", linestyle="--", linewidth=1, label=f"target {target}")
