@@ -52,7 +52,7 @@ from torchrl_devdagger.envs import make_cartpole_env, mirror_action_planes
 from torchrl_devdagger.envs.interface import TaskInterface, probe_task
 from torchrl_devdagger.envs.task_env import locate, make_gym_env, make_user_env
 from torchrl_devdagger.experts import RetryingExpert, make_expert as build_expert
-from torchrl_devdagger.modules import FeatureScaling, GPPolicy, PixelEncoder
+from torchrl_devdagger.modules import EncoderEnsemble, FeatureScaling, GPPolicy, PixelEncoder, make_encoder
 
 __all__ = [
     "EVAL_SEED_OFFSET",
@@ -307,6 +307,8 @@ def _state_estimate_learner(novice: GPNoviceConfig, env: EnvConfig, encoder: Enc
     gp_cfg = novice.for_estimate()
     check_gp_buffers(gp_cfg, env, planes)
     feature = make_pixel_encoder(dataclasses.replace(encoder, latent_dim=state_dim, state_weight=0.0), env, action_planes=planes)
+    if encoder.members > 1:
+        feature = EncoderEnsemble([feature] + [make_encoder(feature.config()) for _ in range(encoder.members - 1)])
     gp = GPPolicy(
         state_dim, action_dim, in_keys=["pixels"], feature=feature, obs_shape=pixel_shape, device=device,
         config=gp_cfg.gp_options().replace(action_mapping=mapping), **heldout,
@@ -315,7 +317,7 @@ def _state_estimate_learner(novice: GPNoviceConfig, env: EnvConfig, encoder: Enc
         gp, state_transform=state_feature if state_feature is not None else _float64, max_frames=encoder.max_frames, estimator_options=encoder.estimator_options(),
         **encoder.estimator_schedule(),
         seed=seed, train_feature=encoder.train_feature, feature_growth=encoder.feature_growth,
-        condition_online=gp_cfg.condition_online, mirror=mirror,
+        bootstrap=encoder.bootstrap, condition_online=gp_cfg.condition_online, mirror=mirror,
         mirror_inputs=mirror_frames,
     )
 

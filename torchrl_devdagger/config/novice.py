@@ -31,6 +31,7 @@ NOVICE_KINDS = ("gp", "mlp", "ensemble")
 ENCODER_ARCHITECTURES = ("plain", "spectral_residual")
 #: How a visual novice's encoder is trained: with the GP on its labels, or by regression onto the state.
 ENCODER_OBJECTIVES = ("marginal_likelihood", "state_estimate")
+MAX_ENSEMBLE_MEMBERS = 16  # encoder.members (modules.encoder_ensemble imports it from here)
 MAX_FRAMES = 1_000_000  # encoder.max_frames: frames a state-estimate novice keeps
 #: When a visual GP novice retrains its encoder: every refit, never, or when the dataset has grown.
 TRAIN_FEATURE_SCHEDULES = ("never", "always", "growth")
@@ -221,6 +222,13 @@ class EncoderConfig(DeepKernelFit):
         max_frames: frames (with their states) a state-estimate novice keeps; the oldest are dropped.
         frame_differences: the CNN also reads the differences of consecutive stacked frames as extra input
             channels, standardized on their own (``PixelEncoder(frame_differences=True)``); needs ``env.frames >= 2``.
+        members: encoders of the state estimate (``objective=state_estimate`` only). 1: one encoder; K >= 2: an
+            :class:`~torchrl_devdagger.modules.EncoderEnsemble` whose members are fitted on bootstrap resamples of
+            the frames; the GP lives on their mean estimate and its std adds the spread of the GP's means at the
+            members' estimates (the gate's score then grows where they disagree). Each member costs its own fit
+            and its own forward pass at every step.
+        bootstrap: with ``members >= 2``, each member is fitted on its own resample (with replacement) of the
+            frames; false: all on the same frames, differing by their initial weights and mini-batch order.
     """
 
     _group: ClassVar[str] = "encoder"
@@ -242,6 +250,8 @@ class EncoderConfig(DeepKernelFit):
     estimator_shift: int = 0
     max_frames: int = 5000
     frame_differences: bool = False
+    members: int = 1
+    bootstrap: bool = True
 
     @classmethod
     def label(cls, name: str) -> str:
@@ -271,6 +281,14 @@ class EncoderConfig(DeepKernelFit):
         self.estimator_shift = check_int(self.label("estimator_shift"), self.estimator_shift, minimum=0)
         self.max_frames = check_int(self.label("max_frames"), self.max_frames, minimum=1, maximum=MAX_FRAMES)
         self.frame_differences = check_bool(self.label("frame_differences"), self.frame_differences)
+        self.members = check_int(self.label("members"), self.members, minimum=1, maximum=MAX_ENSEMBLE_MEMBERS)
+        self.bootstrap = check_bool(self.label("bootstrap"), self.bootstrap)
+        if self.members > 1 and self.objective != "state_estimate":
+            raise ValueError(
+                f"encoder.members={self.members} with encoder.objective={self.objective!r}: an ensemble of encoders is "
+                "built for the state estimate only (encoder=state_estimate, the default visual novice). Set "
+                "encoder.members=1, or encoder.objective=state_estimate."
+            )
         if self.objective == "state_estimate" and (self.state_weight > 0 or self.ssl_weight > 0):
             which = "state_weight" if self.state_weight > 0 else "ssl_weight"
             raise ValueError(

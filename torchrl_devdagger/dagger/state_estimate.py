@@ -6,6 +6,8 @@
 or not. The GP then regresses the expert's labels on the estimated state with the state novice's
 kernel, mean and units, so its std is in the units where the state novice's gate works. The state
 is privileged (free in simulation, not an expert label); the expert labels count as for any novice.
+With an :class:`~torchrl_devdagger.modules.EncoderEnsemble` as the feature every member is fitted
+on its own bootstrap resample, and the GP's prediction spreads with the members' disagreement.
 """
 from __future__ import annotations
 
@@ -18,9 +20,15 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from torchrl_devdagger._validation import check_choice, check_int
+from torchrl_devdagger._validation import check_bool, check_choice, check_int
 from torchrl_devdagger.dagger.learners import TRAIN_FEATURE_SCHEDULES, GPLearner, flip_width
-from torchrl_devdagger.modules.state_estimator import StateEstimatorFitResult, fit_state_estimator, state_estimate_error
+from torchrl_devdagger.modules.encoder_ensemble import EncoderEnsemble
+from torchrl_devdagger.modules.state_estimator import (
+    StateEstimatorFitResult,
+    fit_state_estimator,
+    member_spread,
+    state_estimate_error,
+)
 
 __all__ = ["FrameStore", "StateEstimateLearner"]
 
@@ -107,6 +115,10 @@ class StateEstimateLearner(GPLearner):
             steps over the run to ``steps_per_frame`` times the frames seen. Defaults to 0 (never).
         seed (int): seed of the estimator's mini-batch order (one stream per encoder fit, so a
             resumed run draws what the uninterrupted one did).
+        bootstrap (bool): with an :class:`~torchrl_devdagger.modules.EncoderEnsemble` as the feature, each
+            member is fitted on its own resample (with replacement) of the frames; False: every member on
+            all of them (the members then differ by their initial weights and mini-batch order). Each fit
+            logs ``estimator_spread_<j>``, the members' mean std of the estimate on the frames. Defaults to True.
         **kwargs: :class:`~torchrl_devdagger.dagger.GPLearner`'s (``condition_online``, ``mirror``,
             ``train_feature``, ``feature_growth``); ``mirror_inputs`` (the frames' mirror, for the GP's labels and
             the estimator's frames) defaults to :func:`flip_width`
@@ -140,6 +152,7 @@ class StateEstimateLearner(GPLearner):
         seed: int = 0,
         steps_per_frame: float = 0.0,
         train_feature: str = "growth",
+        bootstrap: bool = True,
         **kwargs: Any,
     ):
         kwargs.setdefault("mirror_inputs", flip_width)
@@ -153,6 +166,7 @@ class StateEstimateLearner(GPLearner):
         self.estimator_options = dict(estimator_options or {})
         self.seed = int(seed)
         self.steps_per_frame = float(steps_per_frame)
+        self.bootstrap = check_bool("StateEstimateLearner(bootstrap)", bootstrap)
         self._estimator_steps = 0  # Adam steps of every encoder fit so far
         self._estimator_fits = 0
         self._estimator_fit_seen = 0  # frames seen at the last encoder fit
@@ -186,7 +200,12 @@ class StateEstimateLearner(GPLearner):
             options = dict(self.estimator_options)
             owed = math.ceil(self.steps_per_frame * self.store.seen) - self._estimator_steps
             options["steps"] = max(int(options.get("steps", 200)), owed)
-            result = fit_state_estimator(self.module.feature, frames, targets, generator=generator, **options)
+            feature = self.module.feature
+            if isinstance(feature, EncoderEnsemble):
+                result = self._fit_members(feature, frames, targets, generator, options)
+                info.update({f"estimator_spread_{j}": value for j, value in enumerate(result.spread)})
+            else:
+                result = fit_state_estimator(feature, frames, targets, generator=generator, **options)
             self._estimator_steps += result.steps
             self._estimator_fits += 1
             self._estimator_fit_seen = self.store.seen
@@ -197,6 +216,29 @@ class StateEstimateLearner(GPLearner):
         info.update(super().refit(inputs, labels, rows))
         info["fit_seconds"] = time.perf_counter() - start
         return info
+
+    def _fit_members(self, ensemble: EncoderEnsemble, frames: torch.Tensor, targets: torch.Tensor,
+                     generator: torch.Generator, options: dict[str, Any]) -> StateEstimatorFitResult:
+        """Fits each member of ``ensemble`` on its own resample of the frames (with replacement when
+        ``bootstrap``; its own mini-batch order either way); returns the fit of the members' mean."""
+        start = time.perf_counter()
+        n = frames.shape[0]
+        ok, messages, steps = True, [], 0
+        initial = state_estimate_error(ensemble, frames, targets).tolist()
+        for i, member in enumerate(ensemble.members):
+            rows = torch.randint(n, (n,), generator=generator) if self.bootstrap else None
+            member_frames = frames if rows is None else frames[rows]
+            member_targets = targets if rows is None else targets[rows]
+            result = fit_state_estimator(member, member_frames, member_targets, generator=generator, **options)
+            ok, steps = ok and result.success, result.steps  # every member takes the same steps
+            if not result.success:
+                messages.append(f"member {i}: {result.message}")
+        fit = StateEstimatorFitResult(success=ok, steps=steps, frames=n, initial_rmse=initial,
+                                      rmse=state_estimate_error(ensemble, frames, targets).tolist(),
+                                      message="; ".join(messages))
+        fit.spread = member_spread(ensemble, frames)
+        fit.seconds = time.perf_counter() - start
+        return fit
 
     def estimate_error(self, frames: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
         """RMSE ``[d]`` of the encoder's state estimate on ``frames`` against the scaled ``states``."""

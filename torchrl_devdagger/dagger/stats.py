@@ -197,12 +197,22 @@ class TrainResult:
 
     def record_refit(self, dataset_size: int, info: dict[str, Any], hyperparameters: dict[str, list[float]]) -> None:
         """Counts a refit of the novice on ``dataset_size`` rows: its figures ``info`` (``fit_ok``, ``fit_seconds``) and
-        the learner's ``hyperparameters`` after it, as an entry of ``refit_log`` (its ``threshold``: the next batch's)."""
+        the learner's ``hyperparameters`` after it, as an entry of ``refit_log`` (its ``threshold``: the next batch's).
+        A refit that fitted a state estimator adds its training RMSE per target (``estimator_rmse``) and, for an
+        ensemble, the members' spread (``estimator_spread``)."""
         self.refits += 1
         self.refit_seconds += info.get("fit_seconds", 0.0)
         self.failed_fits += int(not info.get("fit_ok", 1.0))
-        self.refit_log.append({"frames": self.frames, "dataset_size": dataset_size, "fit_ok": float(info.get("fit_ok", 1.0)),
-                               "fit_seconds": float(info.get("fit_seconds", 0.0)), **hyperparameters, "threshold": None})
+        entry = {"frames": self.frames, "dataset_size": dataset_size, "fit_ok": float(info.get("fit_ok", 1.0)),
+                 "fit_seconds": float(info.get("fit_seconds", 0.0)), **hyperparameters, "threshold": None}
+        for name in ("estimator_rmse", "estimator_spread"):
+            values, j = [], 0
+            while f"{name}_{j}" in info:
+                values.append(float(info[f"{name}_{j}"]))
+                j += 1
+            if values:
+                entry[name] = values
+        self.refit_log.append(entry)
 
     def _count_returns(self, data: TensorDictBase, done: torch.Tensor) -> list[float]:
         """The returns of the episodes that ended in the batch (in the order of their lengths); updates the sums in progress."""

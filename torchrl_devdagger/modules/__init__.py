@@ -1,6 +1,7 @@
-"""TensorDict modules of torchrl-devdagger: the Gaussian-process novice, its feature steps, pixel encoders and an MLP ensemble."""
+"""TensorDict modules of torchrl-devdagger: the Gaussian-process novice, its feature steps, pixel encoders (alone or as an ensemble) and an MLP ensemble."""
 from torchrl_devdagger.modules.batchnorm import recompute_batchnorm_statistics
 from torchrl_devdagger.modules.encoders import ENCODER_ARCHITECTURES, PixelEncoder, make_encoder
+from torchrl_devdagger.modules.encoder_ensemble import EncoderEnsemble
 from torchrl_devdagger.modules.ensemble import MLPEnsemble
 from torchrl_devdagger.modules.features import FeatureScaling
 from torchrl_devdagger.modules.gp import (
@@ -35,6 +36,7 @@ __all__ = [
     "make_likelihood",
     "exact_marginal_log_likelihood",
     "PixelEncoder",
+    "EncoderEnsemble",
     "make_encoder",
     "ENCODER_ARCHITECTURES",
     "DeepKernelFit",

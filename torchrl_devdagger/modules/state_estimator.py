@@ -23,7 +23,7 @@ from torchrl_devdagger.config._base import check_non_negative
 from torchrl_devdagger.modules.batchnorm import recompute_batchnorm_statistics
 from torchrl_devdagger.modules.gp.training_set import short_error
 
-__all__ = ["StateEstimatorFitResult", "fit_state_estimator", "shift_sideways", "state_estimate_error"]
+__all__ = ["StateEstimatorFitResult", "fit_state_estimator", "member_spread", "shift_sideways", "state_estimate_error"]
 
 
 @dataclass
@@ -39,6 +39,8 @@ class StateEstimatorFitResult:
         rmse (list of float): RMSE of each target after training, eval mode, on the training frames.
         seconds (float): wall time of the fit.
         message (str): why it failed, or ``""``.
+        spread (list of float): an ensemble's fit only: the members' std of each target's estimate,
+            averaged over the training frames (empty for one encoder).
     """
 
     success: bool = True
@@ -48,6 +50,7 @@ class StateEstimatorFitResult:
     rmse: list[float] = field(default_factory=list)
     seconds: float = 0.0
     message: str = ""
+    spread: list[float] = field(default_factory=list)
 
 
 def state_estimate_error(encoder: nn.Module, frames: torch.Tensor, targets: torch.Tensor, *, batch_size: int = 512) -> torch.Tensor:
@@ -63,6 +66,24 @@ def state_estimate_error(encoder: nn.Module, frames: torch.Tensor, targets: torc
         return (se / max(frames.shape[0], 1)).sqrt()
     finally:
         encoder.train(was_training)
+
+
+def member_spread(ensemble: nn.Module, frames: torch.Tensor, *, batch_size: int = 512) -> list[float]:
+    """The members' std (over ``K``) of each estimate, averaged over ``frames``: ``[d]`` floats, eval mode, no grad.
+
+    ``ensemble`` has ``forward_members(x) -> [K, N, d]`` (an :class:`~torchrl_devdagger.modules.EncoderEnsemble`).
+    """
+    was_training = ensemble.training
+    ensemble.eval()
+    try:
+        with torch.no_grad():
+            total = None
+            for i in range(0, frames.shape[0], batch_size):
+                std = ensemble.forward_members(_as_float(frames[i : i + batch_size])).to(torch.float64).std(0, unbiased=False)
+                total = std.sum(0) if total is None else total + std.sum(0)
+        return [] if total is None else (total / frames.shape[0]).tolist()
+    finally:
+        ensemble.train(was_training)
 
 
 def shift_sideways(frames: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:

@@ -83,7 +83,10 @@ class GPPolicy(TensorDictModuleBase):
         heldout_std_key, latent_heldout_std_key (NestedKey, optional): where to write the held-out reference
             stds (predictive and latent). Defaults to None: not computed, not written.
         feature (nn.Module, optional): applied to observations before the GP (e.g. :class:`FeatureScaling`
-            or a :class:`~torchrl_devdagger.modules.PixelEncoder`), in eval mode for predictions.
+            or a :class:`~torchrl_devdagger.modules.PixelEncoder`), in eval mode for predictions. A feature with
+            members (:class:`~torchrl_devdagger.modules.EncoderEnsemble`) gives the GP's training inputs by its
+            mean, and a prediction is the mixture of the GP at each member's features: ``loc`` the members'
+            mean, the variance of their locs added to ``scale**2`` and ``latent_scale**2``.
         obs_shape (sequence of int, optional): observation shape, when ``feature`` is given (else
             ``(input_dim,)``); otherwise taken from the first data.
         obs_dtype (torch.dtype, optional): dtype of the stored observations (default: the first data's).
@@ -172,6 +175,8 @@ class GPPolicy(TensorDictModuleBase):
         self.feature = feature
         self._feature_in_float64 = features_are_float64(feature)
         self._trainable_feature = feature is not None and any(p.requires_grad for p in feature.parameters())
+        # a feature with members (EncoderEnsemble): predictions are the mixture of the GP at each member's features
+        self._ensemble_feature = callable(getattr(feature, "forward_members", None))
         self._discrete = opts.action_mapping == "discrete"
         self._argmax = opts.action_mapping == "argmax"
         self.gp = build_gp(opts, input_dim, action_dim)

@@ -8,9 +8,9 @@ import math
 
 import torch
 
-from torchrl_devdagger.modules.gp.training_set import features_of
+from torchrl_devdagger.modules.gp.training_set import features_of, member_features_of
 
-__all__ = ["predict_stacked"]
+__all__ = ["predict_stacked", "mixture_moments"]
 
 
 def predict_stacked(policy, x: torch.Tensor, name: str) -> torch.Tensor:
@@ -56,6 +56,8 @@ def predict_stacked(policy, x: torch.Tensor, name: str) -> torch.Tensor:
                     f"observation shape {obs_shape} of the training data."
                 )
             batch_shape = x.shape[: x.ndim - k]
+            if policy._ensemble_feature:  # the GP at each member's features, as one mixture
+                return _predict_mixture(policy, predictor, x.reshape(-1, *obs_shape), batch_shape, x.dtype, name)
             f = features_of(policy, x.reshape(-1, *obs_shape))
         else:  # feature module, no data yet: the feature module handles the batch dims
             f = features_of(policy, x)
@@ -67,7 +69,41 @@ def predict_stacked(policy, x: torch.Tensor, name: str) -> torch.Tensor:
                 f"shape {tuple(f.shape)}, but input_dim={policy.input_dim}: set input_dim to the feature dimension."
             )
     out = predictor.stacked_rows(f)  # [3, N, m] float64
-    out_dtype = x.dtype if x.is_floating_point() else torch.get_default_dtype()
+    return _checked_output(policy, out, batch_shape, x.dtype, name)
+
+
+def mixture_moments(out: torch.Tensor) -> torch.Tensor:
+    """``[3, N, m]`` (loc, scale, latent_scale) of the equal-weight mixture of ``K`` Gaussians ``out`` ``[3, K, N, m]``.
+
+    ``loc`` is the members' mean loc; each scale is ``sqrt(mean(scale_k ** 2) + var(loc_k))``, the variance of
+    the members' locs (over ``K``, not ``K - 1``) added to both the predictive and the latent variance.
+
+    Examples:
+        >>> out = torch.tensor([[[[1.0]], [[3.0]]], [[[1.0]], [[1.0]]], [[[0.5]], [[0.5]]]])  # K=2, N=1, m=1
+        >>> mixture_moments(out).flatten().tolist()
+        [2.0, 1.4142135381698608, 1.1180340051651]
+    """
+    loc = out[0].mean(0)
+    spread = out[0].var(0, unbiased=False)
+    scale = (out[1].square().mean(0) + spread).sqrt()
+    latent = (out[2].square().mean(0) + spread).sqrt()
+    return torch.stack([loc, scale, latent])
+
+
+def _predict_mixture(policy, predictor, x: torch.Tensor, batch_shape, in_dtype, name: str) -> torch.Tensor:
+    f = member_features_of(policy, x)  # [K, N, d]
+    if f.ndim != 3 or f.shape[-1] != policy.input_dim:
+        raise ValueError(
+            f"GPPolicy: the feature module's members map the input {name} to features of shape {tuple(f.shape)}, but "
+            f"input_dim={policy.input_dim}: set input_dim to the feature dimension."
+        )
+    members, n = f.shape[0], f.shape[1]
+    out = predictor.stacked_rows(f.reshape(members * n, -1)).reshape(3, members, n, -1)
+    return _checked_output(policy, mixture_moments(out), batch_shape, in_dtype, name)
+
+
+def _checked_output(policy, out: torch.Tensor, batch_shape, in_dtype, name: str) -> torch.Tensor:
+    out_dtype = in_dtype if in_dtype.is_floating_point else torch.get_default_dtype()
     cast = out if out_dtype == torch.float64 else out.to(out_dtype)
     # never a silent nan/inf in loc/scale: one reduction of what is returned (a nan, an inf, or a value
     # that overflowed the output dtype makes the sum non-finite; an overflowing sum of finite values

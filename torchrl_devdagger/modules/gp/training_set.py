@@ -19,6 +19,7 @@ __all__ = [
     "check_data",
     "features_of",
     "features_are_float64",
+    "member_features_of",
     "register_buffers",
     "short_error",
     "training_features",
@@ -109,6 +110,21 @@ def features_of(policy, x: torch.Tensor) -> torch.Tensor:
         feat.eval()
     try:
         f = feat(x)
+    finally:
+        if was_training:
+            feat.train()
+    return f.to(torch.float64)
+
+
+def member_features_of(policy, x: torch.Tensor) -> torch.Tensor:
+    """Each member's GP inputs ``[K, N, input_dim]`` float64 of observations ``x`` ``[N, *obs_shape]``, for a feature
+    module with ``forward_members`` (an :class:`~torchrl_devdagger.modules.EncoderEnsemble`), applied in eval mode."""
+    feat = policy.feature
+    was_training = feat.training
+    if was_training:
+        feat.eval()
+    try:
+        f = feat.forward_members(x)
     finally:
         if was_training:
             feat.train()
