@@ -25,8 +25,8 @@ from torchrl_devdagger.dagger.learners import TRAIN_FEATURE_SCHEDULES, GPLearner
 from torchrl_devdagger.modules.encoder_ensemble import EncoderEnsemble
 from torchrl_devdagger.modules.state_estimator import (
     StateEstimatorFitResult,
+    ensemble_fit_figures,
     fit_state_estimator,
-    member_spread,
     state_estimate_error,
 )
 
@@ -233,12 +233,9 @@ class StateEstimateLearner(GPLearner):
             ok, steps = ok and result.success, result.steps  # every member takes the same steps
             if not result.success:
                 messages.append(f"member {i}: {result.message}")
-        fit = StateEstimatorFitResult(success=ok, steps=steps, frames=n, initial_rmse=initial,
-                                      rmse=state_estimate_error(ensemble, frames, targets).tolist(),
-                                      message="; ".join(messages))
-        fit.spread = member_spread(ensemble, frames)
-        fit.seconds = time.perf_counter() - start
-        return fit
+        rmse, spread = ensemble_fit_figures(ensemble, frames, targets)
+        return StateEstimatorFitResult(success=ok, steps=steps, frames=n, initial_rmse=initial, rmse=rmse, spread=spread,
+                                       message="; ".join(messages), seconds=time.perf_counter() - start)
 
     def estimate_error(self, frames: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
         """RMSE ``[d]`` of the encoder's state estimate on ``frames`` against the scaled ``states``."""

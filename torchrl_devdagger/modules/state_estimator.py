@@ -23,7 +23,7 @@ from torchrl_devdagger.config._base import check_non_negative
 from torchrl_devdagger.modules.batchnorm import recompute_batchnorm_statistics
 from torchrl_devdagger.modules.gp.training_set import short_error
 
-__all__ = ["StateEstimatorFitResult", "fit_state_estimator", "member_spread", "shift_sideways", "state_estimate_error"]
+__all__ = ["StateEstimatorFitResult", "ensemble_fit_figures", "fit_state_estimator", "shift_sideways", "state_estimate_error"]
 
 
 @dataclass
@@ -68,20 +68,24 @@ def state_estimate_error(encoder: nn.Module, frames: torch.Tensor, targets: torc
         encoder.train(was_training)
 
 
-def member_spread(ensemble: nn.Module, frames: torch.Tensor, *, batch_size: int = 512) -> list[float]:
-    """The members' std (over ``K``) of each estimate, averaged over ``frames``: ``[d]`` floats, eval mode, no grad.
-
-    ``ensemble`` has ``forward_members(x) -> [K, N, d]`` (an :class:`~torchrl_devdagger.modules.EncoderEnsemble`).
-    """
+def ensemble_fit_figures(ensemble: nn.Module, frames: torch.Tensor, targets: torch.Tensor, *,
+                         batch_size: int = 512) -> tuple[list[float], list[float]]:
+    """``(rmse, spread)`` of an ensemble on ``frames`` in one pass, eval mode, no grad: the RMSE ``[d]`` of the
+    members' mean estimate against ``targets`` ``[n, d]``, and the members' std (over ``K``) of each estimate,
+    averaged over the frames. ``ensemble`` has ``forward_members(x) -> [K, N, d]`` (an
+    :class:`~torchrl_devdagger.modules.EncoderEnsemble`)."""
     was_training = ensemble.training
     ensemble.eval()
     try:
         with torch.no_grad():
-            total = None
+            se = torch.zeros(targets.shape[-1], dtype=torch.float64)
+            spread = torch.zeros(targets.shape[-1], dtype=torch.float64)
             for i in range(0, frames.shape[0], batch_size):
-                std = ensemble.forward_members(_as_float(frames[i : i + batch_size])).to(torch.float64).std(0, unbiased=False)
-                total = std.sum(0) if total is None else total + std.sum(0)
-        return [] if total is None else (total / frames.shape[0]).tolist()
+                members = ensemble.forward_members(_as_float(frames[i : i + batch_size]))
+                se += (members.mean(0).to(torch.float64) - targets[i : i + batch_size].to(torch.float64)).square().sum(0)
+                spread += members.to(torch.float64).std(0, unbiased=False).sum(0)
+        n = max(frames.shape[0], 1)
+        return (se / n).sqrt().tolist(), (spread / n).tolist()
     finally:
         ensemble.train(was_training)
 
