@@ -105,29 +105,25 @@ def features_of(policy, x: torch.Tensor) -> torch.Tensor:
     if policy._feature_in_float64:
         x = x.to(torch.float64)
         return x if feat is None else feat(x)
-    was_training = feat.training
-    if was_training:
-        feat.eval()
-    try:
-        f = feat(x)
-    finally:
-        if was_training:
-            feat.train()
-    return f.to(torch.float64)
+    return _in_eval_mode(feat, feat, x)
 
 
 def member_features_of(policy, x: torch.Tensor) -> torch.Tensor:
     """Each member's GP inputs ``[K, N, input_dim]`` float64 of observations ``x`` ``[N, *obs_shape]``, for a feature
     module with ``forward_members`` (an :class:`~torchrl_devdagger.modules.EncoderEnsemble`), applied in eval mode."""
-    feat = policy.feature
-    was_training = feat.training
+    return _in_eval_mode(policy.feature, policy.feature.forward_members, x)
+
+
+def _in_eval_mode(module: torch.nn.Module, fn, x: torch.Tensor) -> torch.Tensor:
+    """``fn(x)`` as float64 with ``module`` in eval mode (its mode restored after)."""
+    was_training = module.training
     if was_training:
-        feat.eval()
+        module.eval()
     try:
-        f = feat.forward_members(x)
+        f = fn(x)
     finally:
         if was_training:
-            feat.train()
+            module.train()
     return f.to(torch.float64)
 
 
