@@ -7,8 +7,11 @@ baseline policy (the PID expert, a random policy). :func:`run_jobs` runs them on
 run records what defines it (recipe, baseline, overrides) in its ``job.json``; a finished or half-done run whose
 record differs from the job asking for it is refused, not reused. A job can
 depend on a group of other jobs: its ``gate.rate`` is then set to the query rate that group
-measured (a random or budgeted gate at DevDAgger's rate). A job that fails does not stop the
-others; its error is returned with the results.
+measured (a random or budgeted gate at DevDAgger's rate). A job can also spend another job's label
+count (``count_from``, the paired control of one seed): its ``collector.label_budget`` is that
+run's expert labels, its ``gate.warmup_steps`` that run's warm-up and its ``gate.rate`` that run's
+post-warm-up query rate, so a paced random gate has the same warm-up and ends at the same count. A job that fails does not stop the others; its error is returned
+with the results.
 """
 from __future__ import annotations
 
@@ -31,7 +34,8 @@ from torchrl_devdagger.config import RecipeConfig
 from torchrl_devdagger.evaluation import evaluate_policy
 from torchrl_devdagger.factories import eval_seeds, make_eval_env_fn, make_expert
 
-__all__ = ["Job", "JobOutcome", "run_job", "run_jobs", "gated_query_rate", "check_reusable", "BASELINES", "JOB_RECORD"]
+__all__ = ["Job", "JobOutcome", "run_job", "run_jobs", "gated_query_rate", "count_overrides", "check_reusable", "BASELINES",
+           "JOB_RECORD"]
 
 BASELINES = ("expert", "random")
 JOB_RECORD = "job.json"  # in each run folder: what defines the run, checked before it is reused or resumed
@@ -50,6 +54,9 @@ class Job:
         overrides: hydra overrides of the recipe config.
         baseline: ``"expert"`` or ``"random"`` for a baseline job (evaluated in the protocol's state env).
         rate_from: a group whose measured post-warm-up query rate this job takes as ``gate.rate``.
+        count_from: the key of a job whose label count this job spends: ``collector.label_budget`` is that
+            run's ``expert_labels``, ``gate.warmup_steps`` its warm-up and ``gate.rate`` its post-warm-up query
+            rate (:func:`count_overrides`).
         cost: relative run time, for scheduling (longest first).
     """
 
@@ -61,6 +68,7 @@ class Job:
     overrides: tuple[str, ...] = ()
     baseline: str | None = None
     rate_from: str | None = None
+    count_from: str | None = None
     cost: float = 1.0
 
 
@@ -84,6 +92,36 @@ def gated_query_rate(results: Sequence[Mapping[str, Any]]) -> float:
     return sum(rates) / len(rates) if rates else math.nan
 
 
+def count_overrides(results: Mapping[str, Any]) -> tuple[str, str, str]:
+    """The overrides that spend the label count of the run ``results`` with its warm-up.
+
+    ``collector.label_budget`` is the run's ``expert_labels``, ``gate.warmup_steps`` its warm-up, and ``gate.rate``
+    the labels after the warm-up over the steps after it (at least 1e-3; every warm-up step of each env is a
+    label, whether or not the gate's rule would have asked): a random gate with ``gate.pace=true`` then lets the
+    expert drive the same first steps, starts at the same pace and stops at the same count.
+
+    Examples:
+        >>> count_overrides({"expert_labels": 83, "forced_labels": 12, "train": {"frames": 1000, "warmup_steps": 20}})
+        ('collector.label_budget=83', 'gate.warmup_steps=20', 'gate.rate=0.0642857')
+    """
+    labels = int(results["expert_labels"])
+    train = results["train"]
+    warmup = int(train.get("warmup_steps", 0))
+    warmup_labels = min(labels, warmup * int(train.get("num_envs", 1)))
+    steps = int(train["frames"]) - warmup_labels
+    rate = max(1e-3, (labels - warmup_labels) / steps if steps > 0 else 0.0)
+    return (f"collector.label_budget={labels}", f"gate.warmup_steps={warmup}",
+            f"gate.rate={min(rate, 1.0):.6g}")
+
+
+_DERIVED = {"rate_from": ("gate.rate=",), "count_from": ("gate.rate=", "collector.label_budget=", "gate.warmup_steps=")}
+
+
+def _derived_prefixes(job: Job) -> tuple[str, ...]:
+    """The overrides of ``job`` that come from other jobs' runs (not compared by :func:`check_reusable`)."""
+    return tuple(p for name, prefixes in _DERIVED.items() if getattr(job, name) is not None for p in prefixes)
+
+
 def _record(job: Job) -> dict[str, Any]:
     return {"recipe": job.recipe, "baseline": job.baseline, "overrides": list(job.overrides)}
 
@@ -93,7 +131,8 @@ def check_reusable(job: Job) -> None:
 
     A job's folder may already hold a run (finished: ``results.json``; killed: a checkpoint). It
     is reused only if its ``job.json`` records the same recipe, baseline and overrides as ``job``
-    (a ``gate.rate`` that the job takes from its ``rate_from`` group is not compared). A folder
+    (a ``gate.rate`` that the job takes from its ``rate_from`` group, or the rate and budget it takes from
+    its ``count_from`` job (with the warm-up), are not compared). A folder
     without a record (runs made before it existed) is reused as it is.
 
     Raises:
@@ -107,9 +146,9 @@ def check_reusable(job: Job) -> None:
     except (OSError, json.JSONDecodeError) as err:
         raise ValueError(f"{path}: cannot read the run's record ({err!r}); delete {job.run_dir} to run it again.") from None
     asked = _record(job)
-    derived = job.rate_from is not None  # its gate.rate comes from another group's runs
-    old, new = ([str(o) for o in r.get("overrides", []) if not (derived and str(o).startswith("gate.rate="))]
-                for r in (recorded, asked))
+    derived = _derived_prefixes(job)  # overrides that come from other jobs' runs
+    old, new = ([str(o) for o in r.get("overrides", []) if not str(o).startswith(derived)] if derived else
+                [str(o) for o in r.get("overrides", [])] for r in (recorded, asked))
     if (recorded.get("recipe"), recorded.get("baseline"), old) != (asked["recipe"], asked["baseline"], new):
         raise ValueError(
             f"{job.run_dir} holds a run of another setting, so it cannot be reused for {job.key}: it was made with "
@@ -223,11 +262,12 @@ def run_jobs(
 
     Jobs whose ``results.json`` exists are reused without starting a process. A job with
     ``rate_from`` waits until every job of that group has finished and gets ``gate.rate=<its
-    measured post-warm-up query rate>`` (at least 1e-3); if one of them failed, it fails too.
+    measured post-warm-up query rate>`` (at least 1e-3); a job with ``count_from`` waits for that job
+    and gets its :func:`count_overrides`. If a run it depends on failed, it fails too.
 
     Raises:
-        ValueError: for duplicate keys, ``workers < 1``, a ``rate_from`` group with no jobs, or a job whose
-            folder holds a run of another setting (:func:`check_reusable`), before anything runs.
+        ValueError: for duplicate keys, ``workers < 1``, a ``rate_from`` group or ``count_from`` key with no job,
+            or a job whose folder holds a run of another setting (:func:`check_reusable`), before anything runs.
     """
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     import multiprocessing
@@ -243,6 +283,9 @@ def run_jobs(
     for j in jobs:
         if j.rate_from is not None and j.rate_from not in groups:
             raise ValueError(f"Job {j.key} takes its rate from {j.rate_from!r}, which has no jobs in this table.")
+        if j.count_from is not None and j.count_from not in keys:
+            raise ValueError(f"Job {j.key} spends the label count of {j.count_from!r}, which is not a job in this table; "
+                             "add that job, or drop count_from.")
     for j in jobs:  # before anything runs: a folder holding another setting's run is an error, not a result
         check_reusable(j)
 
@@ -264,8 +307,16 @@ def run_jobs(
 
     def ready(job: Job) -> Job | None | str:
         """The job to run (with its rate), None if it must wait, or an error message."""
-        if job.rate_from is None or (Path(job.run_dir) / "results.json").exists():
+        if (job.rate_from is None and job.count_from is None) or (Path(job.run_dir) / "results.json").exists():
             return job
+        if job.count_from is not None:
+            if job.count_from not in outcomes:
+                return None
+            if outcomes[job.count_from].error:
+                return f"its label count comes from {job.count_from}, which failed"
+            derived = _derived_prefixes(job)  # the reference's figures replace any given here
+            kept = tuple(o for o in job.overrides if not str(o).startswith(derived))
+            return replace(job, overrides=(*kept, *count_overrides(outcomes[job.count_from].results)), count_from=None)
         members = groups[job.rate_from]
         if not all(k in outcomes for k in members):
             return None
