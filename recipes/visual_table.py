@@ -53,6 +53,8 @@ def _gated(key: str, title: str, overrides: tuple[str, ...], control: tuple[str,
 ROWS = {
     **_gated("estimate", "Visual DevDAgger, the default (state estimate, the window that follows the cart)", EST, EST),
     **_gated("estimate_decision", "... with gate=decision", (*EST, "gate=decision"), EST),
+    # the decision gate asks the 10 steps before the first refit (the GP's hyperparameters not yet fitted): a longer warm-up
+    "estimate_warmup30": Row("... with a 30-step warm-up (and no gated label after it)", "devdagger", (*EST, "gate.warmup_steps=30")),
     **_gated("estimate_heldout", "... with a threshold calibrated on held-out errors", (*EST, "gate.prior=heldout", "gate.alpha=1.0"), EST),
     **_gated("estimate_weight_variance", "... with the linear mean's weight variance",
              (*EST, "+novice.estimate.mean_weight_prior_std=1.0"), (*EST, "+novice.estimate.mean_weight_prior_std=1.0")),
