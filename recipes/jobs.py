@@ -10,8 +10,8 @@ depend on a group of other jobs: its ``gate.rate`` is then set to the query rate
 measured (a random or budgeted gate at DevDAgger's rate). A job can also spend another job's label
 count (``count_from``, the paired control of one seed): its ``collector.label_budget`` is that
 run's expert labels, its ``gate.warmup_steps`` that run's warm-up and its ``gate.rate`` that run's
-post-warm-up query rate, so a paced random gate has the same warm-up and ends at the same count. A job that fails does not stop the others; its error is returned
-with the results.
+post-warm-up query rate, so a paced random gate has the same warm-up and ends at the same count.
+A job that fails does not stop the others; its error is returned with the results.
 """
 from __future__ import annotations
 
@@ -107,8 +107,9 @@ def count_overrides(results: Mapping[str, Any]) -> tuple[str, str, str]:
     labels = int(results["expert_labels"])
     train = results["train"]
     warmup = int(train.get("warmup_steps", 0))
-    warmup_labels = min(labels, warmup * int(train.get("num_envs", 1)))
-    steps = int(train["frames"]) - warmup_labels
+    warmup_frames = warmup * int(train.get("num_envs", 1))  # a warm-up step of a fleet of N envs is N frames
+    warmup_labels = min(labels, warmup_frames)
+    steps = int(train["frames"]) - warmup_frames
     rate = max(1e-3, (labels - warmup_labels) / steps if steps > 0 else 0.0)
     return (f"collector.label_budget={labels}", f"gate.warmup_steps={warmup}",
             f"gate.rate={min(rate, 1.0):.6g}")
@@ -147,8 +148,7 @@ def check_reusable(job: Job) -> None:
         raise ValueError(f"{path}: cannot read the run's record ({err!r}); delete {job.run_dir} to run it again.") from None
     asked = _record(job)
     derived = _derived_prefixes(job)  # overrides that come from other jobs' runs
-    old, new = ([str(o) for o in r.get("overrides", []) if not str(o).startswith(derived)] if derived else
-                [str(o) for o in r.get("overrides", [])] for r in (recorded, asked))
+    old, new = ([str(o) for o in r.get("overrides", []) if not str(o).startswith(derived)] for r in (recorded, asked))
     if (recorded.get("recipe"), recorded.get("baseline"), old) != (asked["recipe"], asked["baseline"], new):
         raise ValueError(
             f"{job.run_dir} holds a run of another setting, so it cannot be reused for {job.key}: it was made with "
