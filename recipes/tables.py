@@ -144,7 +144,6 @@ def make_table_jobs(rows: Mapping[str, Row], names: Sequence[str], *, protocol: 
                 recipe=row.recipe, overrides=(*overrides, *extra),
                 rate_from=rate_group if row.copy_query_rate else None,
                 count_from=f"{row.control_of}/seed{seed}" if row.control_of is not None else None,
-                cost=3.0 if "encoder.members" in " ".join(row.overrides) else 1.0,
             ))
         if row.recipe == "devdagger" and not row.copy_query_rate and row.control_of is None and rate_group is None:
             rate_group = name

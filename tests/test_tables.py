@@ -86,6 +86,9 @@ def test_table_rows_are_checked_before_anything_runs(tmp_path):
     with pytest.raises(ValueError, match="spends the label count of 'missing/0'"):
         run_jobs([job], conf=CONF, workers=1, progress=False)
     assert not (tmp_path / "c0").exists()
+    bad = {"bad": Row("a bad row", "devdagger", (*TINY[1:], "gate.alpha=-1"))}
+    with pytest.raises(RuntimeError, match=r"(?s)bad/seed0 \(.*run\.log\):\n.*gate\.alpha=-1\.0 is not allowed"):
+        run_table(bad, ["bad"], protocol="paper", seeds=range(1), runs=tmp_path, progress=False)
     # the folder names carry the row's overrides (not the derived budget), so a finished table is found again
     assert run_dir_of(ROWS["gate"], 3, tmp_path).name == "devdagger_env.from_pixels-true_seed3"
 
